@@ -1,0 +1,86 @@
+"""``jsnake``: the command-line interface.
+
+Each subcommand lives in its own module ``planner.commands.<name>`` that
+defines ``register(subparsers)``; it adds its parser and sets ``func`` to a
+handler ``func(args) -> int``.  Exit codes: 0 ok, 2 bad input (a malformed
+file, an infeasible problem, a dead port), 1 any other failure.  Errors print
+one paragraph, never a traceback (set ``JSNAKE_DEBUG=1`` to get one).
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import os
+import sys
+
+from . import __version__
+from .errors import JSnakeError
+
+#: Subcommands in the order ``jsnake --help`` lists them, with a one-line summary.
+SUBCOMMANDS: dict[str, str] = {
+    "check": "validate a problem file and summarise it against the robot",
+    "plan": "search, optimise and schedule a plan for a problem file",
+    "simulate": "predict wall forces of an FTL execution (paper-style table)",
+    "calibrate": "fit the mechanics model to the paper's force table",
+    "preview": "plot a plan (channel, body, bends, forces) to an image",
+    "emulate": "run the board emulator on a pseudo-terminal and print its port",
+    "execute": "execute a plan's schedule on the board or the built-in emulator",
+    "report": "plot force traces and the force table from an execution journal",
+    "bench": "run benchmarks and write bench/*.md",
+}
+
+
+def _placeholder(sub, name: str, summary: str) -> None:
+    p = sub.add_parser(name, help=f"{summary} (not built yet)",
+                       description=f"{summary}.  This subcommand is not built yet.")
+    p.add_argument("args", nargs=argparse.REMAINDER, help=argparse.SUPPRESS)
+
+    def run(_args) -> int:
+        print(f"jsnake {name}: not built yet in this version.", file=sys.stderr)
+        return 1
+
+    p.set_defaults(func=run)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="jsnake",
+        description="Motion planner for follow-the-leader continuum robots with "
+                    "fibre-jamming variable stiffness (JammingSnake).",
+    )
+    parser.add_argument("--version", action="version", version=f"jsnake {__version__}")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+    for name, summary in SUBCOMMANDS.items():
+        modname = f"{__package__}.commands.{name}"
+        try:
+            mod = importlib.import_module(modname)
+        except ModuleNotFoundError as exc:
+            if exc.name != modname:
+                raise
+            _placeholder(sub, name, summary)
+            continue
+        mod.register(sub)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    if not getattr(args, "func", None):
+        parser.print_help()
+        return 2
+    try:
+        return int(args.func(args) or 0)
+    except JSnakeError as exc:
+        if os.environ.get("JSNAKE_DEBUG"):
+            raise
+        print(f"jsnake {args.command}: error: {exc.message}", file=sys.stderr)
+        return exc.exit_code
+    except KeyboardInterrupt:
+        print(f"jsnake {args.command}: interrupted.", file=sys.stderr)
+        return 1
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())

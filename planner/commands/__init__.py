@@ -1,0 +1,1 @@
+"""One module per ``jsnake`` subcommand; each defines ``register(subparsers)``."""

@@ -1,0 +1,45 @@
+"""Unit conversions between the SI core and the mm/deg/mN edges.
+
+Everything inside the planner is SI (m, rad, N, s).  Files, the CLI and plots
+speak mm, degrees and mN.  Convert only at those edges, and only with these
+helpers, so that a grep for ``units.`` finds every crossing.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+MM_PER_M = 1000.0
+MN_PER_N = 1000.0
+
+
+def mm_to_m(x):
+    """Millimetres -> metres (scalars or numpy arrays)."""
+    return np.asarray(x, dtype=float) / MM_PER_M if not isinstance(x, (int, float)) else x / MM_PER_M
+
+
+def m_to_mm(x):
+    """Metres -> millimetres (scalars or numpy arrays)."""
+    return np.asarray(x, dtype=float) * MM_PER_M if not isinstance(x, (int, float)) else x * MM_PER_M
+
+
+def deg_to_rad(x):
+    """Degrees -> radians (scalars or numpy arrays)."""
+    return np.deg2rad(x) if not isinstance(x, (int, float)) else math.radians(x)
+
+
+def rad_to_deg(x):
+    """Radians -> degrees (scalars or numpy arrays)."""
+    return np.rad2deg(x) if not isinstance(x, (int, float)) else math.degrees(x)
+
+
+def n_to_mn(x):
+    """Newtons -> millinewtons (scalars or numpy arrays)."""
+    return np.asarray(x, dtype=float) * MN_PER_N if not isinstance(x, (int, float)) else x * MN_PER_N
+
+
+def mn_to_n(x):
+    """Millinewtons -> newtons (scalars or numpy arrays)."""
+    return np.asarray(x, dtype=float) / MN_PER_N if not isinstance(x, (int, float)) else x / MN_PER_N

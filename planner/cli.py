@@ -19,6 +19,7 @@ from .errors import JSnakeError
 
 #: Subcommands in the order ``jsnake --help`` lists them, with a one-line summary.
 SUBCOMMANDS: dict[str, str] = {
+    "run": "the whole job: plan, preview and execute (emulator) every given problem",
     "check": "validate a problem file and summarise it against the robot",
     "plan": "search, optimise and schedule a plan for a problem file",
     "simulate": "predict wall forces of an FTL execution (paper-style table)",

@@ -156,9 +156,12 @@ class RobotSpec:
             if not (v > 0 and math.isfinite(v)):
                 key, kind = _FILE_KEYS[name]
                 bad(key, _to_file(v, kind), "a positive number")
-        if not 0 < self.bend_limit_gentle <= self.bend_limit_max <= 30 * _DEG:
+        if not 0 < self.bend_limit_max <= 30 * _DEG:
+            bad("bend_limit_max_deg", round(units.rad_to_deg(self.bend_limit_max), 6),
+                "a bend limit between 0 and 30 deg")
+        if not 0 < self.bend_limit_gentle <= self.bend_limit_max:
             bad("bend_limit_gentle_deg", round(units.rad_to_deg(self.bend_limit_gentle), 6),
-                "0 < gentle <= max <= 30 deg")
+                f"between 0 and bend_limit_max_deg ({units.rad_to_deg(self.bend_limit_max):g} deg)")
         if not 0 < self.tendon_polar < 0.5 * math.pi:
             bad("tendon_polar_deg", units.rad_to_deg(self.tendon_polar), "between 0 and 90 deg")
         if not 0 < self.fjm_polar < 0.5 * math.pi:
@@ -166,6 +169,14 @@ class RobotSpec:
         if self.tendon_radial + 0.5 * self.tendon_channel_diameter > self.radius:
             bad("cap_radius_mm", round(units.m_to_mm(self.cap_radius), 6),
                 "small enough that the tendon channels (r sin alpha) lie inside the body")
+        if self.fjm_radial + 0.5 * self.fjm_channel_diameter > self.radius:
+            bad("fjm_polar_deg", round(units.rad_to_deg(self.fjm_polar), 6),
+                "small enough that the FJM channels (r sin beta + channel radius) lie inside "
+                "the body")
+        if self.cap_radius * math.sin(0.5 * self.bend_limit_max) > self.radius:
+            bad("cap_radius_mm", round(units.m_to_mm(self.cap_radius), 6),
+                "small enough that the rolling contact at the maximum bend (r sin(theta/2)) "
+                "stays on the cap")
         if self.fjm_diameter > self.fjm_channel_diameter:
             bad("fjm_diameter_mm", units.m_to_mm(self.fjm_diameter),
                 "no larger than the FJM channel diameter")

@@ -15,14 +15,22 @@ MM_PER_M = 1000.0
 MN_PER_N = 1000.0
 
 
+def _scale(x, k, divide=False):
+    """``x * k`` (or ``x / k``) for Python scalars (stays a float) or array-likes (a float
+    ndarray).  Dividing by 1000 rather than multiplying by 0.001 keeps mm -> m -> mm exact."""
+    if not isinstance(x, (int, float)):
+        x = np.asarray(x, dtype=float)
+    return x / k if divide else x * k
+
+
 def mm_to_m(x):
     """Millimetres -> metres (scalars or numpy arrays)."""
-    return np.asarray(x, dtype=float) / MM_PER_M if not isinstance(x, (int, float)) else x / MM_PER_M
+    return _scale(x, MM_PER_M, divide=True)
 
 
 def m_to_mm(x):
     """Metres -> millimetres (scalars or numpy arrays)."""
-    return np.asarray(x, dtype=float) * MM_PER_M if not isinstance(x, (int, float)) else x * MM_PER_M
+    return _scale(x, MM_PER_M)
 
 
 def deg_to_rad(x):
@@ -37,9 +45,9 @@ def rad_to_deg(x):
 
 def n_to_mn(x):
     """Newtons -> millinewtons (scalars or numpy arrays)."""
-    return np.asarray(x, dtype=float) * MN_PER_N if not isinstance(x, (int, float)) else x * MN_PER_N
+    return _scale(x, MN_PER_N)
 
 
 def mn_to_n(x):
     """Millinewtons -> newtons (scalars or numpy arrays)."""
-    return np.asarray(x, dtype=float) / MN_PER_N if not isinstance(x, (int, float)) else x / MN_PER_N
+    return _scale(x, MN_PER_N, divide=True)

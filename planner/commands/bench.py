@@ -32,7 +32,8 @@ def register(sub) -> None:
                     + (", ".join(f"{n} ({m.SUMMARY})" for n, m in mods.items()) or "none"))
     p.add_argument("name", nargs="?", default="all", choices=["all", *mods],
                    help="which benchmark to run (default: all)")
-    p.add_argument("--out-dir", default="bench", help="directory for the .md files (default: bench)")
+    p.add_argument("--out-dir", default="bench",
+                   help="directory for the .md files (default: bench)")
     p.add_argument("--quick", action="store_true",
                    help="fewer repetitions (a smoke run; numbers are not for quoting)")
     for m in mods.values():

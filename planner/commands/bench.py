@@ -67,5 +67,32 @@ def run(args) -> int:
         if hasattr(mods[name], "summary_lines"):
             summary += [f"## {name}", "", *mods[name].summary_lines(), ""]
     if args.name == "all":
-        (out / "summary.md").write_text("\n".join(summary) + "\n")
+        summary += _cost_curve_section(mods, names, out)
+        tmp = out / "summary.md.tmp"
+        tmp.write_text("\n".join(summary) + "\n")
+        tmp.replace(out / "summary.md")
     return 0
+
+
+def _cost_curve_section(mods: dict, names: list, out: Path) -> list[str]:
+    """Plot every benchmark's ``cost_curve()`` points (optional hook, see
+    planner/benchmarks/__init__.py) to ``bench/cost_vs_length.png``; summary lines."""
+    points = []
+    for name in names:
+        if hasattr(mods[name], "cost_curve"):
+            for p in mods[name].cost_curve() or []:
+                points.append({"series": name, **p})
+    lines = ["## cost against path length", ""]
+    if not points:
+        return lines + ["No benchmark reported cost-against-length points.", ""]
+    from ..preview import save_cost_curve
+    save_cost_curve(points, out / "cost_vs_length.png")
+    _progress(f"cost curve ({len(points)} points) -> {out / 'cost_vs_length.png'}")
+    lines += ["![cost against path length](cost_vs_length.png)", "",
+              "| series | path length (mm) | cost (median) | spread |", "|---|---|---|---|"]
+    for p in sorted(points, key=lambda q: (q["series"], q.get("length_mm", q.get("n_slots", 0)))):
+        x = p.get("length_mm", p.get("n_slots"))
+        unit = p.get("cost_unit", "s")
+        spread = (f"{p['lo']:.3g}–{p['hi']:.3g} {unit}" if "lo" in p and "hi" in p else "–")
+        lines.append(f"| {p['series']} | {x:.0f} | {p['cost']:.3g} {unit} | {spread} |")
+    return lines + [""]

@@ -1,0 +1,309 @@
+"""``jsnake bench plan``: optimised vs naive vs tendon-only plans, NLP solve times, the
+discrete choices measured, and the solve time against path length up to 200 segments.
+
+* **Plans** (every shipped problem): the *naive* plan (channel centre line = the
+  problem's reference bends, one segment per cycle, ES1), the *optimised* plan (search
+  seed 0 -> :func:`planner.optimize.optimize` -> strategy by simulation) and the
+  *tendon-only* baseline (the same naive path run as a plain TDCR), each predicted by
+  ``planner.mechanics.simulate`` (planar; 3D problems report the NLP's stand-in
+  objective only) and scheduled by :func:`planner.schedule.compile_schedule`.
+* **Solve times**: NLP build, the chosen solve and the whole optimisation (medians and
+  spreads over repeats), and the whole ``jsnake plan`` command in a fresh process.
+* **Solvers** by name on the same problem; **partitions**: the DP candidates against
+  exhaustive enumeration of every composition; **strategies** ES1..ES4 by simulation.
+* **Scaling**: a serpentine 20 mm channel traced by a chain of n segments (10 deg bends),
+  n = 12 .. 200, the NLP with the clearance force model (the mechanics core is built for
+  the 12-segment prototype).
+"""
+
+from __future__ import annotations
+
+import math
+import statistics
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+SUMMARY = "optimised vs naive vs tendon-only plans, NLP solve times, scaling to 200 segments"
+_LAST: dict = {}
+ROOT = Path(__file__).resolve().parents[2]
+
+
+def _med(xs):
+    xs = [x for x in xs if x is not None and math.isfinite(x)]
+    return statistics.median(xs) if xs else float("nan")
+
+
+def _spread(xs):
+    xs = [x for x in xs if x is not None and math.isfinite(x)]
+    return (min(xs), max(xs)) if xs else (float("nan"), float("nan"))
+
+
+def _peak_mean(pred):
+    if pred is None:
+        return float("nan"), float("nan")
+    return 1e3 * pred.metrics["peak_wall_force_n"], 1e3 * pred.metrics["mean_wall_force_n"]
+
+
+def _fmt(x, nd=1):
+    return "n/a" if x is None or not math.isfinite(x) else f"{x:.{nd}f}"
+
+
+# ----------------------------------------------------------------------------- scaling problem
+def serpentine_problem(n: int):
+    """A 2D problem whose 20 mm channel is the axis of an n-segment chain with the bend
+    pattern 0, 0, +10 x 4, 0, 0, -10 x 4 (deg) repeated; goal = that chain's tip."""
+    from planner import kinematics as kin
+    from planner.problem import problem_from_dict
+    from planner.robot import RobotSpec
+
+    pat = [0, 0, 10, 10, 10, 10, 0, 0, -10, -10, -10, -10]
+    deg = [pat[j % len(pat)] for j in range(n)]
+    spec = RobotSpec().with_segments(n)
+    fk = kin.planar_forward_kinematics(spec, np.radians(deg), entry_xy=(0.0, 0.0),
+                                       entry_heading=math.pi / 2)
+    pts = [[round(float(x) * 1e3, 6), round(float(y) * 1e3, 6)] for x, y, _ in fk.points[1:]]
+    tip = pts[-1]
+    data = {
+        "format": "jsnake-problem/1", "name": f"serpentine_{n}", "dim": 2,
+        "bend_mode": "gentle", "margin_mm": 0.5, "robot": {"segment_count": n},
+        "entry": {"position_mm": [0.0, 0.0], "direction": [0.0, 1.0]},
+        "channel": [{"name": "serpentine", "inner_diameter_mm": 20.0,
+                     "pieces": [{"kind": "polyline", "points_mm": pts}]}],
+        "goal": {"position_mm": tip, "tolerance_mm": 2.0},
+        "reference": {"signed_bends_deg": deg},
+    }
+    return problem_from_dict(data, file=f"<serpentine {n}>")
+
+
+# ----------------------------------------------------------------------------- sections
+def _plans(progress, repeats):
+    import glob
+
+    from planner import optimize as O
+    from planner import schedule as S
+    from planner.problem import load_problem
+    from planner.search import find_path
+
+    rows = []
+    for path in sorted(glob.glob(str(ROOT / "problems" / "*.toml"))):
+        prob = load_problem(path)
+        progress(f"plan: {prob.name}")
+        th, g, cyc, _ref = O.naive_plan(prob)
+        naive_pred = O.predict(prob, th, g, cyc, mode="fjm", strategy="ES1")
+        tdcr_pred = O.predict(prob, th, g, cyc, mode="tdcr")
+        naive_dur = S.schedule_duration(S.compile_schedule(prob, th, g, cyc), prob.robot)
+        sr = find_path(prob, seed=0)
+        times, solve_t, build_t, res = [], [], [], None
+        for _ in range(repeats):
+            t0 = time.perf_counter()
+            res = O.optimize(prob, sr, simulate=False)
+            times.append(time.perf_counter() - t0)
+            solve_t.append(res.solver["solve_time_s"])
+            build_t.append(res.solver["build_time_s"])
+        t0 = time.perf_counter()
+        res = O.choose_strategy(prob, res)
+        sim_t = time.perf_counter() - t0
+        sched = S.compile_schedule(prob, res.bends, res.directions, res.cycles)
+        dur = S.schedule_duration(sched, prob.robot)
+        rows.append({"name": prob.name, "dim": prob.dim, "naive": _peak_mean(naive_pred),
+                     "opt": _peak_mean(res.predicted), "tdcr": _peak_mean(tdcr_pred),
+                     "nlp_peak": res.objective["force_peak_mN"],
+                     "naive_cycles": len(cyc), "cycles": len(res.cycles),
+                     "partition": list(res.partition), "strategy": res.strategy,
+                     "naive_dur": naive_dur, "dur": dur, "opt_time": times,
+                     "solve": solve_t, "build": build_t, "n_solves": res.solver["n_solves"],
+                     "sim_time": sim_t, "force_model": res.solver["force_model"],
+                     "strategies": res.solver.get("strategies", [])})
+    return rows
+
+
+def _cli_times(progress, repeats):
+    out = []
+    for name in ("c_gentle", "s_sharp"):
+        ts = []
+        for _ in range(repeats):
+            t0 = time.perf_counter()
+            r = subprocess.run([sys.executable, "-m", "planner.cli", "plan",
+                                str(ROOT / "problems" / f"{name}.toml"), "-o",
+                                f"/tmp/jsnake-bench-{name}.plan.json"],
+                               capture_output=True, text=True, cwd=ROOT)
+            ts.append(time.perf_counter() - t0 if r.returncode == 0 else float("nan"))
+        progress(f"jsnake plan {name}: {_med(ts):.2f} s")
+        out.append((name, ts))
+    return out
+
+
+def _solvers(progress):
+    from planner import optimize as O
+    from planner.problem import load_problem
+
+    prob = load_problem(ROOT / "problems" / "c_gentle.toml")
+    ref = prob.reference_bends()
+    rows = []
+    for fm_name, fm in (("clearance", O.ClearanceForceModel()),
+                        ("mechanics", O.default_force_model(prob, "fjm"))):
+        for solver in ("ipopt", "feasiblesqpmethod", "sqpmethod"):
+            try:
+                nlp = O.ChainNLP(prob, len(ref), solver=solver, force_model=fm)
+                ts, rec = [], None
+                for _ in range(3):
+                    rec = nlp.solve((1,) * len(ref), "ES1", ref)
+                    ts.append(rec.solve_time_s)
+                rows.append((fm_name, solver, rec.status, rec.iterations, _med(ts),
+                             rec.objective))
+            except Exception as exc:  # noqa: BLE001 - a solver that cannot run is a result
+                rows.append((fm_name, solver, f"error: {type(exc).__name__}", 0,
+                             float("nan"), float("nan")))
+            progress(f"solver {solver} ({fm_name}): {rows[-1][2]}")
+    return rows
+
+
+def _partitions(progress, quick):
+    from planner import optimize as O
+    from planner.problem import load_problem
+
+    prob = load_problem(ROOT / "problems" / "s_sharp.toml")
+    ref = prob.reference_bends()
+    nlp = O.ChainNLP(prob, len(ref))
+    fm = nlp.force_model
+    fpar = fm.values(ref, (1,) * len(ref), "ES1") if fm.sequential else None
+    out = {}
+    for label, cands in (("DP candidates", O.candidate_partitions([ref], 4)),
+                         ("exhaustive (parts <= 4)",
+                          O.all_partitions(len(ref), 4)[: 200 if quick else None])):
+        t0 = time.perf_counter()
+        recs = [nlp.solve(p, "ES1", ref, max_outer=1, fparams=fpar) for p in cands]
+        dt = time.perf_counter() - t0
+        ok = [r for r in recs if r.success]
+        best = min(ok, key=lambda r: r.total) if ok else None
+        out[label] = (len(cands), dt, best)
+        progress(f"partitions {label}: {len(cands)} candidates in {dt:.1f} s")
+    return out
+
+
+def _scaling(progress, sizes):
+    from planner import optimize as O
+
+    rows = []
+    for n in sizes:
+        prob = serpentine_problem(n)
+        ref = prob.reference_bends()
+        t0 = time.perf_counter()
+        nlp = O.ChainNLP(prob, n, force_model=O.ClearanceForceModel())
+        build = time.perf_counter() - t0
+        part = O.dp_partition(ref, 4, 1e-6)
+        ts, its, rec = [], [], None
+        for _ in range(3):
+            rec = nlp.solve(part, "ES1", ref)
+            ts.append(rec.solve_time_s)
+            its.append(rec.iterations)
+        rows.append((n, nlp.nxv, nlp.ng, build, _med(ts), _spread(ts), int(_med(its)),
+                     rec.status, len(part)))
+        progress(f"scaling n={n}: {_med(ts) * 1e3:.0f} ms, {rec.status}")
+    return rows
+
+
+# ----------------------------------------------------------------------------- report
+def run(args, progress) -> str:
+    quick = bool(getattr(args, "quick", False))
+    reps = 1 if quick else 3
+    t_all = time.perf_counter()
+    plans = _plans(progress, reps)
+    cli = _cli_times(progress, 1 if quick else 3)
+    solvers = _solvers(progress)
+    parts = _partitions(progress, quick)
+    sizes = (12, 25, 50) if quick else (12, 25, 50, 100, 150, 200)
+    scal = _scaling(progress, sizes)
+    L = ["# Plan benchmark (`jsnake bench plan`)", "",
+         f"Generated by `jsnake bench plan{' --quick' if quick else ''}` on "
+         f"{time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())}; {reps} repeat(s); "
+         "2-core shared machine (wall-clock times are noisy: medians, min-max in brackets).",
+         "",
+         "## Predicted wall force: optimised vs naive vs tendon-only", "",
+         "Naive = the channel centre line (reference bends), one segment per cycle, ES1.  "
+         "Tendon-only = the naive path run as a plain TDCR.  Forces are the mechanics "
+         "model's `simulate` (peak / mean wall force over the execution, mN); 3D problems "
+         "cannot be simulated (the model is planar): their row gives the NLP's clearance "
+         "stand-in objective only.  Durations are the compiled schedules' (s).", "",
+         "| problem | naive peak / mean | optimised peak / mean | opt / naive | "
+         "tendon-only peak | tendon-only / opt | cycles naive -> opt (partition) | "
+         "strategy | duration naive -> opt (ratio) |",
+         "|---|---|---|---|---|---|---|---|---|"]
+    for r in plans:
+        npk, nmn = r["naive"]
+        opk, omn = r["opt"]
+        tpk, _ = r["tdcr"]
+        ratio = opk / npk if npk and math.isfinite(npk) and npk > 0 else float("nan")
+        tr = tpk / opk if opk and math.isfinite(opk) and opk > 0 else float("nan")
+        opt_cell = (f"{_fmt(opk)} / {_fmt(omn)}" if math.isfinite(opk) else
+                    f"n/a (NLP stand-in {_fmt(r['nlp_peak'])})")
+        L.append(f"| {r['name']} | {_fmt(npk)} / {_fmt(nmn)} | {opt_cell} | {_fmt(ratio, 2)} | "
+                 f"{_fmt(tpk)} | {_fmt(tr, 1)} | {r['naive_cycles']} -> {r['cycles']} "
+                 f"{r['partition']} | {r['strategy']} | {r['naive_dur']:.0f} -> {r['dur']:.0f} "
+                 f"({r['dur'] / r['naive_dur']:.2f}) |")
+    L += ["", "## Solve times", "",
+          "| problem | force model | NLP build ms | chosen solve ms | optimise total ms | "
+          "solves | strategy simulations ms |", "|---|---|---|---|---|---|---|"]
+    for r in plans:
+        lo, hi = _spread(r["solve"])
+        tlo, thi = _spread(r["opt_time"])
+        L.append(f"| {r['name']} | {r['force_model']} | {_med(r['build']) * 1e3:.0f} | "
+                 f"{_med(r['solve']) * 1e3:.0f} [{lo * 1e3:.0f}-{hi * 1e3:.0f}] | "
+                 f"{_med(r['opt_time']) * 1e3:.0f} [{tlo * 1e3:.0f}-{thi * 1e3:.0f}] | "
+                 f"{r['n_solves']} | {r['sim_time'] * 1e3:.0f} |")
+    L += ["", "Whole `jsnake plan FILE -o plan.json` in a fresh process (start-up, search, "
+          "optimise, strategy simulations, tendon-only prediction, schedule, write):", ""]
+    for name, ts in cli:
+        lo, hi = _spread(ts)
+        L.append(f"- {name}: {_med(ts):.2f} s [{lo:.2f}-{hi:.2f}]")
+    L += ["", "## Solvers by name (c_gentle, one segment per cycle, from the reference "
+          "bends)", "", "| force model | solver | status | iterations | solve ms | "
+          "objective |", "|---|---|---|---|---|---|"]
+    for fm, solver, st, it, t, obj in solvers:
+        L.append(f"| {fm} | {solver} | {st} | {it} | {_fmt(t * 1e3, 0)} | {_fmt(obj, 3)} |")
+    L += ["", "## Discrete choices", "", "Cycle partition (s_sharp, cycles of at most 4 "
+          "segments, each candidate one NLP with the force linearised at the reference; "
+          "total = force objective + 0.1 mN/s x duration):", "",
+          "| candidates | number | time s | best partition | best total |", "|---|---|---|---|---|"]
+    for label, (num, dt, best) in parts.items():
+        L.append(f"| {label} | {num} | {dt:.1f} | "
+                 f"{list(best.partition) if best else 'none'} | "
+                 f"{_fmt(best.total, 2) if best else 'n/a'} |")
+    L += ["", "FJM extension strategy (optimised plans, full simulation of each):", "",
+          "| problem | " + " | ".join(f"ES{k} peak mN" for k in range(1, 5)) + " |",
+          "|---|---|---|---|---|"]
+    for r in plans:
+        if r["strategies"]:
+            cells = {s["strategy"]: s["peak_mN"] for s in r["strategies"]}
+            L.append(f"| {r['name']} | " + " | ".join(_fmt(cells.get(f'ES{k}'), 1)
+                                                      for k in range(1, 5)) + " |")
+    L += ["", "## Solve time against path length", "",
+          "Serpentine 20 mm channel traced by an n-segment chain (0, 0, +10 x 4, 0, 0, "
+          "-10 x 4 deg, repeated), DP partition, clearance force model, from the reference "
+          "bends; median of 3 solves.", "",
+          "| segments | variables | constraints | build s | solve ms [min-max] | "
+          "iterations | ms / iteration | cycles | status |",
+          "|---|---|---|---|---|---|---|---|---|"]
+    for n, nv, ng, b, t, (lo, hi), it, st, nc in scal:
+        L.append(f"| {n} | {nv} | {ng} | {b:.2f} | {t * 1e3:.0f} [{lo * 1e3:.0f}-{hi * 1e3:.0f}] "
+                 f"| {it} | {t * 1e3 / max(it, 1):.2f} | {nc} | {st} |")
+    L += ["", f"Total benchmark time {time.perf_counter() - t_all:.0f} s.", ""]
+    _LAST.update({"plans": plans, "cli": cli, "scaling": scal})
+    return "\n".join(L)
+
+
+def summary_lines() -> list[str]:
+    out = []
+    for r in _LAST.get("plans", []):
+        npk, opk, tpk = r["naive"][0], r["opt"][0], r["tdcr"][0]
+        if math.isfinite(opk) and math.isfinite(npk):
+            out.append(f"- {r['name']}: peak {opk:.0f} mN optimised vs {npk:.0f} naive, "
+                       f"{tpk:.0f} tendon-only; duration {r['dur']:.0f} s vs "
+                       f"{r['naive_dur']:.0f} s")
+    for name, ts in _LAST.get("cli", []):
+        out.append(f"- `jsnake plan {name}`: {_med(ts):.2f} s")
+    return out

@@ -1,0 +1,245 @@
+"""Calibration of the mechanics model to the given rows of the paper's Table II.
+
+Only the C-Gentle and S-Sharp rows of Table II are given (the other two are
+withheld and are what the model is judged on); ``planner/data/paper_table2.json``
+holds exactly those rows.  :func:`fit` adjusts the few uncertain parameters
+(:data:`planner.mechanics.params.FITTED`) with a deterministic pattern search in
+log space from the built-in defaults (fixed start, fixed step schedule, no
+randomness), so ``jsnake calibrate`` is reproducible.  :func:`compare` gives the
+cell-by-cell comparison that ``docs/calibration.md`` shows.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import time
+from dataclasses import dataclass
+from importlib import resources
+from pathlib import Path
+
+import numpy as np
+
+from . import units
+from .errors import BadInputError
+
+COLUMNS = ("Tendon", "ES1", "ES2", "ES3", "ES4")
+PHASES = ("phase1", "phase2", "phase3")
+CHECKPOINTS = ("bottom", "middle", "top")
+
+#: Search bounds (SI) of the fitted parameters.
+BOUNDS = {
+    "k_body": (2e-4, 0.2),
+    "k_jammed": (2e-3, 2.0),
+    "fjm_friction_per_rad": (1e-3, 20.0),
+    "fjm_offset_friction": (1.0, 2e4),
+    "steer_error": (1e-3, 0.2),
+    "tendon_coupling": (1e-3, 1.0),
+}
+
+
+def load_paper_table() -> dict:
+    """The given rows of Table II (``planner/data/paper_table2.json``)."""
+    res = resources.files("planner").joinpath("data/paper_table2.json")
+    return json.loads(res.read_text())
+
+
+def resolve_problem(path: str, problems_dir=None) -> Path:
+    """Locate a scenario's problem file (as named in the table file)."""
+    cands = []
+    if problems_dir is not None:
+        cands.append(Path(problems_dir) / Path(path).name)
+    cands += [Path(path), Path(__file__).resolve().parent.parent / path]
+    for c in cands:
+        if c.is_file():
+            return c
+    raise BadInputError(
+        f"cannot find the problem file {path!r} of a calibration scenario (looked in "
+        f"{', '.join(str(c) for c in cands)}). Run from the repository root or pass "
+        "--problems-dir.")
+
+
+@dataclass
+class Scenario:
+    name: str
+    problem: object
+    bends: np.ndarray
+    directions: np.ndarray
+    cells: dict
+
+
+def load_scenarios(problems_dir=None) -> list[Scenario]:
+    from .problem import load_problem
+    table = load_paper_table()
+    out = []
+    for name, sc in table["scenarios"].items():
+        prob = load_problem(resolve_problem(sc["problem"], problems_dir))
+        sb = np.asarray(prob.reference_bends(), float).ravel()
+        out.append(Scenario(name, prob, np.abs(sb), np.where(sb >= 0, 0.0, math.pi),
+                            sc["cells"]))
+    return out
+
+
+def model_tables(params, scenario: Scenario) -> dict:
+    """{column: forces table (N)} of the model on one scenario (Tendon, ES1..ES4)."""
+    from .mechanics import simulate
+    out = {}
+    for col in COLUMNS:
+        mode = "tdcr" if col == "Tendon" else "fjm"
+        pred = simulate(scenario.problem, scenario.bends, scenario.directions, mode=mode,
+                        strategy=None if mode == "tdcr" else col, params=params,
+                        record_rects=False)
+        out[col] = pred.forces
+    return out
+
+
+def compare(scenario: Scenario, tables: dict) -> list[dict]:
+    """Cell-by-cell comparison (mN): paper cell, model value, within 1 sd, ratio."""
+    rows = []
+    for cp, phases in scenario.cells.items():
+        for ph, cols in phases.items():
+            for col, cell in cols.items():
+                v = tables[col].get(cp, {}).get(ph)
+                model = None if v is None else float(units.n_to_mn(v))
+                row = {"scenario": scenario.name, "checkpoint": cp, "phase": ph,
+                       "column": col, "paper": cell, "model_mN": model}
+                if isinstance(cell, dict):
+                    m, sd = cell["mean_mN"], cell["sd_mN"]
+                    row["within_sd"] = model is not None and abs(model - m) <= sd
+                    row["ratio"] = (model / m) if model is not None else None
+                elif cell == "NT":
+                    row["within_sd"] = model is not None and model == 0.0
+                    row["ratio"] = None
+                else:  # "--"
+                    row["within_sd"] = model is None
+                    row["ratio"] = None
+                rows.append(row)
+    return rows
+
+
+def cell_cost(row: dict) -> float:
+    """Objective contribution of one cell (dimensionless)."""
+    cell, model = row["paper"], row["model_mN"]
+    if isinstance(cell, dict):
+        m = cell["mean_mN"]
+        v = 0.0 if model is None else model
+        return (math.log((v + 2.0) / (m + 2.0)) / math.log(1.25)) ** 2
+    if cell == "NT":
+        return 0.0 if not model else (model / 10.0) ** 2
+    return 0.0
+
+
+def objective(params, scenarios) -> tuple[float, list]:
+    rows = []
+    for sc in scenarios:
+        rows += compare(sc, model_tables(params, sc))
+    return float(sum(cell_cost(r) for r in rows)), rows
+
+
+def _to_x(params, names):
+    return np.array([math.log(getattr(params, n)) for n in names])
+
+
+def _from_x(params, names, x):
+    kw = {}
+    for n, v in zip(names, x, strict=True):
+        lo, hi = BOUNDS[n]
+        kw[n] = float(min(max(math.exp(v), lo), hi))
+    return params.with_values(**kw)
+
+
+def fit(start, scenarios, names=None, max_evals: int = 80, step0: float = 0.7,
+        step_min: float = 0.08, progress=None):
+    """Deterministic pattern (compass) search in log-parameter space.
+
+    Returns (best params, best cost, history [(evals, cost)]).  Fixed start, fixed
+    coordinate order and step schedule: reproducible."""
+    names = list(names or BOUNDS)
+    x = _to_x(start, names)
+    best, _rows = objective(_from_x(start, names, x), scenarios)
+    evals, hist, step = 1, [(1, best)], step0
+    while step >= step_min and evals < max_evals:
+        improved = False
+        for i in range(len(names)):
+            for sgn in (+1.0, -1.0):
+                if evals >= max_evals:
+                    break
+                xt = x.copy()
+                xt[i] += sgn * step
+                lo, hi = BOUNDS[names[i]]
+                xt[i] = min(max(xt[i], math.log(lo)), math.log(hi))
+                if xt[i] == x[i]:
+                    continue
+                c, _ = objective(_from_x(start, names, xt), scenarios)
+                evals += 1
+                if c < best - 1e-9:
+                    best, x, improved = c, xt, True
+                    hist.append((evals, best))
+                    if progress:
+                        progress(f"eval {evals}: cost {best:.3f} "
+                                 f"({names[i]} -> {math.exp(xt[i]):.4g})")
+                    break
+        if not improved:
+            step *= 0.5
+    return _from_x(start, names, x), best, hist
+
+
+def provenance(cost, hist, names) -> dict:
+    return {"method": "jsnake calibrate: deterministic compass search in log space "
+                      "from the built-in defaults",
+            "fitted": list(names), "objective": round(float(cost), 4),
+            "evaluations": int(hist[-1][0]) if hist else 0,
+            "data": "Table II, rows C-Gentle and S-Sharp only (planner/data/paper_table2.json)",
+            "date": time.strftime("%Y-%m-%d")}
+
+
+def _fmt_cell(cell) -> str:
+    if isinstance(cell, dict):
+        return f"{cell['mean_mN']:.0f} ± {cell['sd_mN']:.0f}"
+    return str(cell)
+
+
+def _fmt_model(v) -> str:
+    if v is None:
+        return "--"
+    if v == 0:
+        return "NT"
+    return f"{v:.0f}"
+
+
+def render_markdown(rows, params, cost, extra_lines=()) -> str:
+    """docs/calibration.md: the fit cell by cell, paper vs model."""
+    lines = ["# Calibration of the wall-force model", "",
+             "Generated by `jsnake calibrate` (do not edit by hand).  Data: the given rows of "
+             "Table II (C-Gentle, S-Sharp) in `planner/data/paper_table2.json`; the withheld "
+             "rows are not used.  Model: `planner/mechanics` (docs/mechanics.md), parameters "
+             f"version `{params.version}` in `planner/data/mechanics_params.json`.", "",
+             "## Fitted parameters", "", "| parameter | value (SI) |", "|---|---|"]
+    from .mechanics.params import FITTED
+    for n in FITTED:
+        lines.append(f"| `{n}` | {getattr(params, n):.5g} |")
+    lines += [f"| objective | {cost:.3f} |", "",
+              "## Cell by cell (mN)", "",
+              "`ok` = within the paper's ±1 sd (numbers), NT reproduced, or -- reproduced; "
+              "ratio = model / paper mean.", "",
+              "| scenario | checkpoint | phase | column | paper | model | ok | ratio |",
+              "|---|---|---|---|---|---|---|---|"]
+    n_num = n_sd = n_15 = n_nt = n_nt_ok = 0
+    for r in rows:
+        ratio = "" if r["ratio"] is None else f"{r['ratio']:.2f}"
+        lines.append(f"| {r['scenario']} | {r['checkpoint']} | {r['phase'][-1]} | "
+                     f"{r['column']} | {_fmt_cell(r['paper'])} | {_fmt_model(r['model_mN'])} | "
+                     f"{'yes' if r['within_sd'] else 'no'} | {ratio} |")
+        if isinstance(r["paper"], dict):
+            n_num += 1
+            n_sd += bool(r["within_sd"])
+            if r["ratio"] is not None and 1 / 1.5 <= r["ratio"] <= 1.5:
+                n_15 += 1
+        elif r["paper"] == "NT":
+            n_nt += 1
+            n_nt_ok += bool(r["within_sd"])
+    lines += ["", "## Summary", "",
+              f"- numeric cells within ±1 sd: {n_sd} / {n_num}",
+              f"- numeric cells within a factor 1.5: {n_15} / {n_num}",
+              f"- no-touch cells reproduced: {n_nt_ok} / {n_nt}", *extra_lines, ""]
+    return "\n".join(lines)

@@ -1,0 +1,83 @@
+"""``jsnake calibrate``: fit the mechanics model to the given rows of Table II.
+
+Deterministic (fixed start = the built-in defaults, fixed search schedule), so the
+same code gives the same parameters.  Writes ``planner/data/mechanics_params.json``
+(versioned, with provenance) and ``docs/calibration.md`` (cell by cell, paper vs
+model), both atomically.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+DESCRIPTION = """\
+Fit the uncertain parameters of the wall-force model (body and jammed-FJM stiffness, FJM
+friction, steering error, tendon coupling) to the rows of the paper's Table II that are
+given (C-Gentle and S-Sharp; the withheld rows are never used) with a deterministic
+compass search from the built-in defaults.  Writes the versioned parameter file (default:
+the packaged planner/data/mechanics_params.json) and docs/calibration.md with the fit
+cell by cell.  --report-only re-renders the report for the current parameters."""
+
+
+def register(sub) -> None:
+    p = sub.add_parser("calibrate", help="fit the mechanics model to the paper's force table",
+                       description=DESCRIPTION)
+    p.add_argument("--problems-dir", default=None,
+                   help="directory holding c_gentle.toml and s_sharp.toml (default: problems/)")
+    p.add_argument("--max-evals", type=int, default=80,
+                   help="objective evaluations of the search (default 80; each runs the "
+                        "two scenarios in all five columns)")
+    p.add_argument("-o", "--output", default=None,
+                   help="parameter file to write (default: the packaged one)")
+    p.add_argument("--report", default="docs/calibration.md",
+                   help="Markdown report to write (default docs/calibration.md)")
+    p.add_argument("--report-only", action="store_true",
+                   help="do not fit; evaluate the current parameters and write the report")
+    p.set_defaults(func=run)
+
+
+def _atomic_write(path: Path, text: str) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    with os.fdopen(fd, "w") as fh:
+        fh.write(text)
+    os.replace(tmp, path)
+
+
+def run(args) -> int:
+    from .. import calibration as cal
+    from ..mechanics.params import FITTED, MechanicsParams, default_params_path, load_params
+
+    def progress(msg):
+        print(f"[calibrate] {msg}", file=sys.stderr, flush=True)
+
+    scenarios = cal.load_scenarios(args.problems_dir)
+    t0 = time.perf_counter()
+    if args.report_only:
+        params = load_params(args.output)
+        cost, rows = cal.objective(params, scenarios)
+    else:
+        start = MechanicsParams()
+        progress(f"fitting {', '.join(FITTED)} from the defaults "
+                 f"(max {args.max_evals} evaluations)")
+        best, cost, hist = cal.fit(start, scenarios, FITTED, max_evals=args.max_evals,
+                                   progress=progress)
+        version = time.strftime("1.%Y%m%d")
+        params = best.with_values(version=version,
+                                  provenance=cal.provenance(cost, hist, FITTED))
+        cost, rows = cal.objective(params, scenarios)
+        out = Path(args.output) if args.output else Path(str(default_params_path()))
+        _atomic_write(out, json.dumps(params.to_json(), indent=1) + "\n")
+        progress(f"wrote {out}")
+    extra = [f"- objective {cost:.3f}; {time.perf_counter() - t0:.0f} s on this machine",
+             "- reproduce: `uv run jsnake calibrate` (deterministic; the report alone: "
+             "`uv run jsnake calibrate --report-only`)"]
+    md = cal.render_markdown(rows, params, cost, extra)
+    _atomic_write(Path(args.report), md)
+    progress(f"wrote {args.report} (objective {cost:.3f})")
+    return 0

@@ -1,0 +1,134 @@
+"""``jsnake execute PLAN``: stream a plan's schedule to the board (or the built-in emulator)."""
+
+from __future__ import annotations
+
+import json
+import sys
+import time
+
+from ..errors import BadInputError, ExecutionError, PlanFileError
+
+
+def register(sub) -> None:
+    p = sub.add_parser(
+        "execute", help="execute a plan's schedule on the board or the built-in emulator",
+        description="Execute the command schedule of PLAN (a plan JSON file whose 'schedule' "
+                    "key holds the hw command list, or a bare JSON list of commands).  The "
+                    "schedule is checked against the board's interlocks first.  Without "
+                    "--port the built-in emulator is started in-process.  On any fault or "
+                    "Ctrl-C the robot is put in its safe state (motors stopped, every FJM "
+                    "jammed); with --journal the execution can be continued with --resume.")
+    p.add_argument("plan", metavar="PLAN", help="plan JSON file (or a JSON list of commands)")
+    p.add_argument("--port", metavar="PATH", default=None,
+                   help="serial port of the board or of `jsnake emulate` (default: start the "
+                        "built-in emulator)")
+    p.add_argument("--journal", metavar="FILE", default=None,
+                   help="append-only execution journal (JSONL, fsync'd); needed for --resume")
+    p.add_argument("--resume", action="store_true",
+                   help="continue the execution recorded in --journal (nothing is repeated "
+                        "or skipped)")
+    p.add_argument("--accept-reset", action="store_true",
+                   help="if the board was reset, trust the positions it retained and continue "
+                        "(otherwise a reset stops the execution: re-home and start again)")
+    p.add_argument("--time-scale", type=float, default=1.0, metavar="X",
+                   help="built-in emulator only: multiply physical durations by X (default 1)")
+    p.add_argument("--faults", metavar="SPEC", default=None,
+                   help="built-in emulator only: random fault rates (see `jsnake emulate`)")
+    p.add_argument("--window", type=int, default=8,
+                   help="most unfinished commands on the board at once (default 8)")
+    p.add_argument("--quiet", action="store_true", help="no progress display")
+    p.set_defaults(func=run)
+
+
+def read_schedule(path: str):
+    """The schedule of a plan file (the 'schedule' key) or of a bare command list."""
+    from hw.commands import schedule_from_json
+    from hw.errors import ScheduleError
+
+    try:
+        with open(path, encoding="utf-8") as f:
+            data = json.load(f)
+    except FileNotFoundError as exc:
+        raise PlanFileError(f"plan file {path} does not exist.") from exc
+    except (OSError, UnicodeDecodeError) as exc:
+        raise PlanFileError(f"cannot read plan file {path}: {exc}.") from exc
+    except json.JSONDecodeError as exc:
+        raise PlanFileError(f"plan file {path} is not valid JSON (line {exc.lineno}, column "
+                            f"{exc.colno}: {exc.msg}).") from exc
+    try:
+        return schedule_from_json(data)
+    except ScheduleError as exc:
+        raise PlanFileError(f"plan file {path}: {exc.message}", field=exc.field) from exc
+
+
+class _ProgressPrinter:
+    def __init__(self, stream=None):
+        self.stream = stream = stream if stream is not None else sys.stderr
+        self.tty = stream.isatty()
+        self.last = 0.0
+
+    def __call__(self, p) -> None:
+        now = time.monotonic()
+        final = p.done == p.total
+        if not final and now - self.last < (0.1 if self.tty else 2.0):
+            return
+        self.last = now
+        eta = f"{int(p.eta_s // 60)}:{int(p.eta_s % 60):02d}"
+        cyc = f"cycle {p.cycle}" if p.cycle is not None else ""
+        line = f"[{p.done:>5}/{p.total}] {cyc:<9} ETA {eta:>6}  {p.description[:60]}"
+        if self.tty:
+            self.stream.write("\r" + line.ljust(100) + ("\n" if final else ""))
+        else:
+            self.stream.write(line + "\n")
+        self.stream.flush()
+
+
+def run(args) -> int:
+    from hw.driver import Driver
+    from hw.emulator import Emulator
+    from hw.errors import HwError
+
+    schedule = read_schedule(args.plan)
+    if args.resume and not args.journal:
+        raise BadInputError("--resume needs --journal FILE (the journal of the execution to "
+                            "continue).")
+    if args.port is None and args.resume:
+        raise BadInputError("--resume needs --port: a freshly started built-in emulator has "
+                            "none of the previous execution's state.")
+    if args.window < 1:
+        raise BadInputError(f"--window is {args.window}, expected >= 1.")
+    emu = None
+    try:
+        if args.port is None:
+            emu = Emulator(time_scale=args.time_scale, faults=args.faults)
+            port = emu.start()
+            print(f"jsnake execute: built-in emulator on {port} (time scale "
+                  f"{args.time_scale:g})", file=sys.stderr)
+        else:
+            if args.faults:
+                raise BadInputError("--faults only applies to the built-in emulator (without "
+                                    "--port); for `jsnake emulate` pass it there.")
+            port = args.port
+        drv = Driver(port, window=args.window)
+        ident = drv.open()
+        print(f"jsnake execute: {ident.describe()}", file=sys.stderr)
+        printer = None if args.quiet else _ProgressPrinter()
+        try:
+            res = drv.execute(schedule, journal_path=args.journal, resume=args.resume,
+                              accept_reset=args.accept_reset,
+                              progress=printer)
+        finally:
+            drv.close()
+    except HwError as exc:
+        if exc.exit_code == 2:
+            raise BadInputError(exc.message) from exc
+        raise ExecutionError(exc.message) from exc
+    finally:
+        if emu is not None:
+            emu.stop()
+    pos = ", ".join(f"{a} {v:.3f}" for a, v in
+                    ((a, drv.table[a].to_mm(s)) for a, s in res.final_positions.items()))
+    print(f"executed {res.executed} of {res.total} steps ({res.skipped_done} already done) in "
+          f"{res.elapsed_s:.2f} s; resends {res.resends}, resyncs {res.resyncs}; final "
+          f"positions (mm): {pos}")
+    return 0

@@ -1,0 +1,225 @@
+"""``jsnake preview PLAN -o plan.png [--animate plan.gif]``: plot a plan to an image.
+
+One figure from which a user judges a plan before trusting it on hardware:
+the channel walls, obstacles and checkpoints, the path and the body, the joint
+bends against the 10°/15° limits, the predicted force per checkpoint and phase
+(FJM-assisted against tendon-only) and the cycles and duration.  The plotting
+itself is :mod:`planner.preview`; this module finds the problem, fills in the
+prediction for the mode the plan does not carry (``planner.mechanics.simulate``)
+and writes the files.
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+from pathlib import Path
+
+from ..errors import BadInputError, JSnakeError, PlanFileError
+
+OTHER_MODE = {"fjm": "tdcr", "tdcr": "fjm"}
+
+
+def register(sub) -> None:
+    p = sub.add_parser(
+        "preview", help="plot a plan (channel, body, bends, forces) to an image",
+        description="Plot a plan to one image: channel walls, obstacles and every checkpoint, "
+                    "the path and the body at the end of each FTL cycle, the joint bends "
+                    "against the 10/15 deg limits, the predicted force per checkpoint and "
+                    "phase for FJM-assisted and tendon-only operation, the cycles and the "
+                    "duration.  --animate also writes a GIF of the FTL cycles with the swept "
+                    "area (paper Fig. 3 D).")
+    p.add_argument("plan", help="plan file (JSON, from 'jsnake plan')")
+    p.add_argument("-o", "--output", default=None,
+                   help="image to write (.png/.pdf/.svg; default: PLAN with .png)")
+    p.add_argument("--animate", metavar="GIF", default=None,
+                   help="also write an animation of the FTL cycles (GIF)")
+    p.add_argument("--problem", default=None,
+                   help="problem file (default: the file named in the plan)")
+    p.add_argument("--no-compare", action="store_true",
+                   help="do not simulate the other mode (tendon-only / FJM) for comparison")
+    p.add_argument("--dpi", type=int, default=110, help="image resolution (default 110)")
+    p.add_argument("--json", action="store_true",
+                   help="print what was drawn (the figure manifest) as JSON")
+    p.set_defaults(func=run)
+
+
+def load_plan(path) -> dict:
+    """Read and validate a plan file (``planner.planfile.read_plan``); PlanFileError if bad."""
+    path = Path(path)
+    if not path.is_file():
+        raise PlanFileError(f"plan file '{path}' does not exist (create one with "
+                            "'jsnake plan PROBLEM -o plan.json').", file=str(path))
+    try:
+        from ..planfile import read_plan
+    except ImportError:  # pragma: no cover - planfile is part of the package
+        read_plan = None
+    if read_plan is not None:
+        return read_plan(path)
+    try:
+        return json.loads(path.read_text())
+    except (OSError, ValueError) as exc:  # pragma: no cover
+        raise PlanFileError(f"plan file '{path}' is not valid JSON: {exc}.") from exc
+
+
+def resolve_problem(plan: dict, plan_path, problem_path=None):
+    """The Problem a plan was made for: ``problem_path`` if given, else the plan's
+    ``problem.file`` (relative to the working directory, then to the plan's folder).
+
+    Returns (Problem, notes); a note warns when the problem file's sha256 differs
+    from the one recorded in the plan.  Raises BadInputError if no file is found.
+    """
+    from ..problem import load_problem
+
+    notes = []
+    info = plan.get("problem") or {}
+    if problem_path is None:
+        name = info.get("file") or info.get("path")
+        if not name:
+            raise BadInputError(
+                f"plan '{plan_path}' does not name its problem file (field 'problem.file'); "
+                "pass it with --problem FILE.")
+        here = Path(plan_path).parent
+        cands = [Path(name), here / name, here / Path(name).name]
+        found = next((c for c in cands if c.is_file()), None)
+        if found is None:
+            raise BadInputError(
+                f"plan '{plan_path}' names the problem file '{name}' (field 'problem.file'), "
+                "which does not exist relative to the working directory or the plan; pass "
+                "it with --problem FILE.")
+        problem_path = found
+    problem = load_problem(problem_path)
+    want = info.get("sha256")
+    if want and problem.sha256 and want != problem.sha256:
+        notes.append(f"problem file '{problem_path}' has changed since the plan was made "
+                     f"(sha256 {problem.sha256[:10]}… vs {str(want)[:10]}… in the plan); "
+                     "the preview shows the plan on the current file")
+    return problem, notes
+
+
+def plan_joints_si(plan: dict):
+    """(bends (n,), directions (n,)) in rad from ``plan['path']['joints']``."""
+    import numpy as np
+
+    from .. import units
+    joints = plan.get("path", {}).get("joints", []) or []
+    bends = units.deg_to_rad(np.array([float(j.get("bend_deg", 0.0)) for j in joints]))
+    dirs = units.deg_to_rad(np.array([float(j.get("twist_deg", 0.0)) for j in joints]))
+    return bends, dirs
+
+
+def plan_cycles_si(plan: dict, mode: str | None = None):
+    """The plan's cycles as :class:`planner.schedule.Cycle` (SI).  ``mode='tdcr'``
+    gives them an empty FJM order (tendon-only operation)."""
+    from .. import units
+    from ..preview import plan_cycles
+    from ..schedule import Cycle
+    out = []
+    for c in plan_cycles(plan):
+        order = () if mode == "tdcr" else tuple(int(k) for k in c["fjm_order"])
+        bend = units.deg_to_rad(float(c.get("bend_deg", 0.0)))
+        direction = units.deg_to_rad(float(c.get("direction_deg", c.get("twist_deg", 0.0))))
+        out.append(Cycle(segments=int(c["segments"]), bend=bend, direction=direction,
+                         fjm_order=order or (() if mode == "tdcr" else (1, 2, 3, 4))))
+    return out
+
+
+def simulate_prediction(plan: dict, problem, mode: str, strategy: str | None = None):
+    """Run ``planner.mechanics.simulate`` for the plan's path and cycles in ``mode``
+    ('fjm' or 'tdcr'); returns the Prediction (forces, per-state records, metrics)."""
+    from .. import mechanics
+    bends, dirs = plan_joints_si(plan)
+    cycles = plan_cycles_si(plan, mode) or None
+    kwargs = {"mode": mode}
+    if strategy:
+        kwargs["strategy"] = strategy
+    return mechanics.simulate(problem, bends, dirs, cycles, **kwargs)
+
+
+def simulate_mode(plan: dict, problem, mode: str, strategy: str | None = None) -> dict:
+    """:func:`simulate_prediction` as the DESIGN.md prediction JSON (forces_mN, metrics)."""
+    data = simulate_prediction(plan, problem, mode, strategy).to_json()
+    data.setdefault("mode", mode)
+    return data
+
+
+def comparison_predictions(plan: dict, problem) -> tuple[dict, list[str]]:
+    """Predictions for the modes the plan does not carry, by simulation.
+
+    Returns (mode -> prediction JSON, notes).  A failing simulation becomes a
+    note (the preview then says the comparison is missing), never an exception.
+    """
+    from ..preview import plan_predictions
+    have = plan_predictions(plan)
+    out, notes = {}, []
+    strategy = next((p.get("strategy") for p in have.values() if p.get("strategy")), None)
+    for mode in ("fjm", "tdcr"):
+        if mode in have:
+            continue
+        try:
+            out[mode] = simulate_mode(plan, problem, mode, strategy if mode == "fjm" else None)
+        except (ImportError, NotImplementedError) as exc:
+            notes.append(f"no {mode} prediction: the mechanics model is not available ({exc})")
+        except JSnakeError as exc:
+            notes.append(f"no {mode} prediction: {exc.message}")
+        except (ValueError, TypeError, KeyError) as exc:
+            notes.append(f"no {mode} prediction: simulation failed ({exc})")
+    if len(notes) == 2 and notes[0].split(":", 1)[1] == notes[1].split(":", 1)[1]:
+        notes = ["no FJM-assisted or tendon-only prediction:" + notes[0].split(":", 1)[1]]
+    return out, notes
+
+
+def make_preview(plan_path, output, *, animate=None, problem_path=None, compare=True,
+                 dpi=110, plan=None, problem=None):
+    """Write the preview (and the animation) of a plan; returns (manifest, notes).
+
+    compare: True to simulate the modes the plan does not carry, False for none, or a
+    dict mode -> prediction JSON computed by the caller.
+    """
+    from ..preview import animate_plan, save_preview
+    plan = plan if plan is not None else load_plan(plan_path)
+    notes: list[str] = []
+    if problem is None:
+        problem, n = resolve_problem(plan, plan_path, problem_path)
+        notes += n
+    extra = {}
+    if isinstance(compare, dict):  # predictions computed by the caller
+        extra = compare
+    elif compare:
+        extra, n = comparison_predictions(plan, problem)
+        notes += n
+    manifest = save_preview(plan, problem, output, compare=extra, dpi=dpi,
+                            missing="; ".join(notes) if notes else None)
+    if animate:
+        states = None
+        if compare is not False:  # the mechanics model's bodies (the real swept area)
+            from ..preview import plan_predictions
+            main = next(iter(plan_predictions(plan).values()), {})
+            try:
+                states = simulate_prediction(plan, problem, main.get("mode", "fjm"),
+                                             main.get("strategy")).steps
+            except (ImportError, NotImplementedError, JSnakeError, ValueError) as exc:
+                notes.append(f"animation shows the ideal bodies: simulation failed ({exc})")
+        amani = animate_plan(plan, problem, animate, states=states)
+        notes.append(f"animation: {amani.frames} frames, {amani.notes[0]} ({amani.notes[1]})"
+                     f" -> {animate}")
+    return manifest, notes
+
+
+def run(args) -> int:
+    out = args.output or str(Path(args.plan).with_suffix(".png"))
+    if Path(out).suffix.lower() not in (".png", ".pdf", ".svg"):
+        raise BadInputError(f"-o {out}: the image must end in .png, .pdf or .svg.")
+    if args.animate and Path(args.animate).suffix.lower() != ".gif":
+        raise BadInputError(f"--animate {args.animate}: the animation must end in .gif "
+                            "(Pillow writer; no ffmpeg needed).")
+    manifest, notes = make_preview(args.plan, out, animate=args.animate,
+                                   problem_path=args.problem, compare=not args.no_compare,
+                                   dpi=args.dpi)
+    for n in notes + list(manifest.notes):
+        print(f"jsnake preview: note: {n}", file=sys.stderr)
+    if args.json:
+        print(json.dumps(manifest.to_json(), indent=2))
+    else:
+        print(f"wrote {out}" + (f" and {args.animate}" if args.animate else ""))
+    return 0

@@ -1,0 +1,387 @@
+"""The planar quasi-static chain model, built once as CasADi expressions.
+
+One :class:`ChainModel` holds, for a chain of at most ``n`` joints, the total
+potential energy of the deployed body (docs/mechanics.md, "Energy") as a CasADi
+SX graph, its equilibrium equations, a CasADi Newton ``rootfinder`` that solves
+them (used numerically by the FTL simulator and symbolically, with exact
+implicit derivatives, by :mod:`planner.mechanics.surrogate`), and a function that
+reports contact forces and body geometry.
+
+Unknowns ``z = (q_0 .. q_{n-1}, T)``: the signed joint bends (rad, > 0 = left
+turn, docs/conventions.md), chain joint 0 being the most proximal deployed
+joint, and the tension T (N) of the active tendon.  Parameters ``p`` are one
+packed vector; :class:`Layout` names its slices.
+
+Energy (all terms SI; sources in docs/mechanics.md):
+
+* joints: ``1/2 sum_i K_i (q_i - Q_i)^2`` with K_i, Q_i the sum of the body and
+  every FJM spanning joint i (combined stiffness and stiffness-weighted rest);
+* tendon: the joint moments ``T c_i dl_sigma/dq_i``, ``l_sigma(q) = 2r (1 - cos(alpha -
+  sigma q/2))`` the in-plane tendon passage length of eq. (1) (sigma = +1 left tendon,
+  -1 right), with the tension of a position-controlled compliant drive,
+  ``T = Ks / rho_t * sp(sigma (target - h . q))`` when steering (>= 0: a tendon cannot
+  push), ``T = 0`` otherwise (slack);
+* walls: ``1/2 k_c w sp(g)^2`` per body sample and wall side, ``g`` the penetration of
+  the 15 mm body into the tube of the assigned centreline piece (lateral offset, fixed
+  piece per solve), ``sp`` a C1 positive part (exactly zero out of contact); checkpoint
+  rings are flush parts of the wall (their force is read from the wall contacts);
+* dead loads: ``-(F_i . C_i + m_i phi_i)`` (friction of FJMs in their channels, as a force
+  at the joint contact point C_i plus a couple on segment i), ``-F_s . x_s`` at the body
+  samples (wall friction of the sliding body, lagged), gravity ``-W . c_i``.
+
+Rolling caps (docs/conventions.md): segment ends are spheres of radius r; the
+distal pole of one segment and the proximal pole of the next are joined by
+``pm_next = pp - r t(phi) + 2 r t(phi + q/2) - r t(phi + q)``, the contact point is
+``C = pp - r t(phi) + r t(phi + q/2)``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import casadi as ca
+import numpy as np
+
+#: Axial sample positions along each segment (fraction of pole-to-pole length).
+SAMPLE_T = (0.0, 0.5, 1.0)
+
+
+def smooth_pos(g, eps):
+    """C1 positive part of a penetration g (m): 0 for g <= 0, g^2/(2 eps) up to eps, then
+    g - eps/2 (exactly zero out of contact, so "no touch" is exact).  SX or numpy."""
+    if isinstance(g, (ca.SX, ca.MX, ca.DM)):
+        return ca.if_else(g <= 0, 0, ca.if_else(g < eps, g * g / (2 * eps), g - eps / 2))
+    g = np.asarray(g, float)
+    return np.where(g <= 0, 0.0, np.where(g < eps, g * g / (2 * eps), g - eps / 2))
+
+
+def smooth_pos_d(g, eps):
+    """Derivative of :func:`smooth_pos`."""
+    if isinstance(g, (ca.SX, ca.MX, ca.DM)):
+        return ca.if_else(g <= 0, 0, ca.if_else(g < eps, g / eps, 1))
+    g = np.asarray(g, float)
+    return np.where(g <= 0, 0.0, np.where(g < eps, g / eps, 1.0))
+
+
+@dataclass(frozen=True)
+class Layout:
+    """Slices of the packed parameter vector of a :class:`ChainModel`."""
+
+    n: int
+    n_samples: int
+    n_rims: int
+
+    def sizes(self):
+        n, ns = self.n, self.n_samples
+        return [("K", n), ("Q", n), ("tc", n), ("sigma", 1), ("steer", 1), ("h", n),
+                ("target", 1), ("Ks", 1), ("base", 3), ("s_first", 1), ("seg_on", n),
+                ("samp_a", 2 * ns), ("samp_n", 2 * ns), ("samp_R", ns), ("samp_w", ns),
+                ("samp_F", 2 * ns),
+ ("load_F", 2 * n), ("load_m", n),
+                ("weight", 2)]
+
+    def slices(self) -> dict:
+        out, i = {}, 0
+        for name, size in self.sizes():
+            out[name] = slice(i, i + size)
+            i += size
+        return out
+
+    @property
+    def size(self) -> int:
+        return sum(s for _, s in self.sizes())
+
+
+class ChainModel:
+    """CasADi model of a planar chain of up to ``n`` joints (see module docstring).
+
+    Parameters
+    ----------
+    spec : RobotSpec (segment_length L, radius R, cap_radius r, tendon_polar alpha).
+    n : number of joint slots (inactive ones are masked by ``seg_on`` = 0).
+    n_rims : unused (kept for a stable signature): the checkpoint rings are flush parts
+        of the tube wall; their force is read from the wall contacts (planner.mechanics.ftl).
+    k_contact : N/m penalty stiffness; eps : m smoothing of the penalty.
+    """
+
+    def __init__(self, spec, n: int, n_rims: int, k_contact: float, eps: float,
+                 k_limit: float = 2.0):
+        self.spec = spec
+        self.k_limit = float(k_limit)
+        self.n = int(n)
+        self.S = len(SAMPLE_T)
+        self.layout = Layout(self.n, self.n * self.S, 0)
+        del n_rims
+        self.sl = self.layout.slices()
+        self.k_contact = float(k_contact)
+        self.eps = float(eps)
+        z = ca.SX.sym("z", self.n + 1)
+        p = ca.SX.sym("p", self.layout.size)
+        self.z_sym, self.p_sym = z, p
+        E, cons, out = self._build(z, p)
+        q = z[: self.n]
+        grad = ca.gradient(E + self._tendon_work, q)
+        res = ca.vertcat(grad, cons)
+        self.energy = ca.Function("energy", [z, p], [E])
+        self.residual = ca.Function("residual", [z, p], [res])
+        self.residual_jac = ca.Function("residual_jac", [z, p],
+                                        [res, ca.densify(ca.jacobian(res, z))])
+        self.report = ca.Function("report", [z, p], [ca.densify(v) for v in out.values()])
+        self.report_names = list(out.keys())
+        self._num = None
+
+    # ------------------------------------------------------------------ build
+    def _build(self, z, p):
+        sp = self.spec
+        L, R, r, alpha = sp.segment_length, sp.radius, sp.cap_radius, sp.tendon_polar
+        n, S, sl = self.n, self.S, self.sl
+        kc, eps = self.k_contact, self.eps
+        q, T = z[:n], z[n]
+        P = {k: p[v] for k, v in sl.items()}
+
+        def tvec(a):
+            return ca.vertcat(ca.cos(a), ca.sin(a))
+
+        def nvec(a):
+            return ca.vertcat(-ca.sin(a), ca.cos(a))
+
+        x0, y0, h0 = P["base"][0], P["base"][1], P["base"][2]
+        pp = ca.vertcat(x0, y0) + P["s_first"] * tvec(h0)   # distal pole of the stub
+        phi = h0
+        E = 0
+        C_list, pm_list, pp_list, phi_list = [], [], [], []
+        for i in range(n):
+            qi = q[i]
+            C = pp - r * tvec(phi) + r * tvec(phi + qi / 2)
+            pm = pp - r * tvec(phi) + 2 * r * tvec(phi + qi / 2) - r * tvec(phi + qi)
+            phi = phi + qi
+            pp = pm + L * tvec(phi)
+            C_list.append(C)
+            pm_list.append(pm)
+            pp_list.append(pp)
+            phi_list.append(phi)
+        # joints
+        K, Q = P["K"], P["Q"]
+        E += 0.5 * ca.sum1(K * (q - Q) ** 2)
+        # rolling caps collide beyond the maximum bend (15 deg, Sec. II / V-B): stiff stop
+        qmax = sp.bend_limit_max
+        for i in range(n):
+            E += 0.5 * self.k_limit * (smooth_pos(q[i] - qmax, 1e-3) ** 2
+                                       + smooth_pos(-q[i] - qmax, 1e-3) ** 2)
+        # tendon (eq. 1, in-plane passage length of the left/right tendon)
+        sig = P["sigma"]
+        ltend = 2 * r * (1 - ca.cos(alpha - sig * q / 2))
+        # tendon: position-controlled through a compliant drive (rotational stiffness Ks
+        # at the steered joints), tension >= 0 (a tendon cannot push)
+        rho = r * ca.sin(alpha)
+        err = sig * (P["target"] - ca.dot(P["h"], q))
+        cons = T - P["steer"] * P["Ks"] / rho * smooth_pos(err, 1e-4)
+        self._tendon_work = T * ca.sum1(P["tc"] * ltend)
+        # walls (tube samples)
+        samp_f, samp_fv = [], []
+        sa, sn = P["samp_a"], P["samp_n"]
+        for i in range(n):
+            tdir, ndir = tvec(phi_list[i]), nvec(phi_list[i])
+            del ndir
+            for k, tk in enumerate(SAMPLE_T):
+                j = i * S + k
+                x = pm_list[i] + (tk * L) * tdir
+                a = sa[2 * j: 2 * j + 2]
+                nr = sn[2 * j: 2 * j + 2]
+                y = ca.dot(nr, x - a)
+                gl = y + R - P["samp_R"][j]
+                gr = -y + R - P["samp_R"][j]
+                w = P["samp_w"][j] * P["seg_on"][i]
+                E += -ca.dot(P["samp_F"][2 * j: 2 * j + 2], x) * P["seg_on"][i]
+                spl, spr = smooth_pos(gl, eps), smooth_pos(gr, eps)
+                E += 0.5 * kc * w * (spl ** 2 + spr ** 2)
+                fl = kc * w * spl * smooth_pos_d(gl, eps)
+                fr = kc * w * spr * smooth_pos_d(gr, eps)
+                samp_f.append(fl + fr)
+                samp_fv.append((fr - fl) * nr)
+        # dead loads and gravity
+        for i in range(n):
+            F = P["load_F"][2 * i: 2 * i + 2]
+            E += -(ca.dot(F, C_list[i]) + P["load_m"][i] * phi_list[i])
+            c = pm_list[i] + 0.5 * L * tvec(phi_list[i])
+            E += -P["seg_on"][i] * ca.dot(P["weight"], c)
+        out = {
+            "C": ca.horzcat(*C_list).T,
+            "pm": ca.horzcat(*pm_list).T,
+            "pp": ca.horzcat(*pp_list).T,
+            "phi": ca.vertcat(*phi_list),
+            "samp_f": ca.vertcat(*samp_f),
+            "samp_fv": ca.horzcat(*samp_fv).T,
+        }
+        return E, cons, out
+
+    # ------------------------------------------------------------------ numeric use
+    def empty_params(self) -> np.ndarray:
+        """A zero parameter vector with sensible neutral values (K = 1, w = 0)."""
+        p = np.zeros(self.layout.size)
+        p[self.sl["K"]] = 1.0
+        p[self.sl["sigma"]] = 1.0
+        p[self.sl["samp_R"]] = 1.0
+        return p
+
+    def _numeric(self):
+        if self._num is None:
+            self._num = _NumericFns(self)
+        return self._num
+
+    def solve(self, z0: np.ndarray, p: np.ndarray, tol: float = 1e-9, max_iter: int = 80):
+        """Damped Newton on the equilibrium equations from ``z0`` (numeric, same graph).
+
+        Returns ``(z (n+1,), max |residual|)``; the residual's units are N m (joint
+        moments) and rad (steering constraint)."""
+        num = self._numeric()
+        z = np.array(z0, float)
+        r, J = num.resjac(z, p)
+        nr = float(np.max(np.abs(r)))
+        best = (z.copy(), nr)
+        # 1) capped full Newton steps (non-monotone: contact kinks make the residual rise
+        #    for a step or two), keeping the best iterate
+        for _ in range(max_iter // 2):
+            if not np.isfinite(nr) or nr < tol:
+                break
+            try:
+                dz = np.linalg.solve(J, -r)
+            except np.linalg.LinAlgError:
+                break
+            if not np.all(np.isfinite(dz)):
+                break
+            big = np.max(np.abs(dz[: self.n]))
+            if big > 0.087:             # at most 5 deg per joint per step
+                dz *= 0.087 / big
+            z = z + dz
+            r, J = num.resjac(z, p)
+            nr = float(np.max(np.abs(r)))
+            if np.isfinite(nr) and nr < best[1]:
+                best = (z.copy(), nr)
+        if best[1] < tol:
+            return best
+        # 2) Levenberg-Marquardt from the best iterate (monotone, robust)
+        z, nr = best
+        r, J = num.resjac(z, p)
+        lam = 1e-6 * float(np.trace(J.T @ J)) / len(z) + 1e-30
+        for _ in range(max_iter):
+            if nr < tol:
+                break
+            JtJ = J.T @ J
+            g = J.T @ r
+            accepted = False
+            for _lm in range(25):
+                dz = np.linalg.solve(JtJ + lam * np.eye(len(z)), -g)
+                zt = z + dz
+                rt, Jt = num.resjac(zt, p)
+                nt = float(np.max(np.abs(rt)))
+                if np.isfinite(nt) and nt < nr:
+                    accepted = True
+                    lam = max(lam * 0.1, 1e-30)
+                    break
+                lam *= 10.0
+            if not accepted:
+                break
+            z, r, J, nr = zt, rt, Jt, nt
+        return z, nr
+
+    def evaluate(self, z: np.ndarray, p: np.ndarray) -> dict:
+        """Geometry and contact forces at ``z`` (numpy arrays, SI; see ``report_names``)."""
+        return self._numeric().report(z, p)
+
+
+def _cache_dir():
+    import os
+    from pathlib import Path
+    d = os.environ.get("JSNAKE_CACHE") or os.path.join(
+        os.environ.get("XDG_CACHE_HOME") or os.path.join(Path.home(), ".cache"), "jsnake")
+    return Path(d)
+
+
+def _compiled(funcs, tag: str):
+    """Compile CasADi functions to a shared library (gcc -O1), cached on disk by content
+    hash; returns {name: external Function} or None (no compiler, JSNAKE_NO_JIT=1)."""
+    import hashlib
+    import os
+    import shutil
+    import subprocess
+    import tempfile
+    if os.environ.get("JSNAKE_NO_JIT") or shutil.which("gcc") is None:
+        return None
+    try:
+        tmpd = tempfile.mkdtemp(prefix="jsnake-cg-")
+        cname = f"jsnake_{tag}.c"
+        cg = ca.CodeGenerator(cname, {"with_header": False})
+        for f in funcs:
+            cg.add(f)
+        src = cg.dump()
+        h = hashlib.sha256(src.encode()).hexdigest()[:16]
+        cache = _cache_dir()
+        cache.mkdir(parents=True, exist_ok=True)
+        so = cache / f"jsnake_{tag}_{h}.so"
+        if not so.exists():
+            cpath = os.path.join(tmpd, cname)
+            with open(cpath, "w") as fh:
+                fh.write(src)
+            tmp_so = os.path.join(tmpd, "out.so")
+            subprocess.run(["gcc", "-fPIC", "-shared", "-O1", cpath, "-o", tmp_so, "-lm"],
+                           check=True, capture_output=True, timeout=300)
+            shutil.move(tmp_so, str(so) + ".tmp")
+            os.replace(str(so) + ".tmp", so)
+        shutil.rmtree(tmpd, ignore_errors=True)
+        return {f.name(): ca.external(f.name(), str(so)) for f in funcs}
+    except Exception:  # noqa: BLE001 - any compiler trouble: fall back to the VM
+        return None
+
+
+class _NumericFns:
+    """Zero-copy numeric calls (``Function.buffer``) of a model's residual+Jacobian and
+    report functions, compiled to C when a compiler is available (same graph)."""
+
+    def __init__(self, model: ChainModel):
+        import hashlib
+        tag = hashlib.sha256(repr((model.spec, model.n, model.k_contact, model.eps,
+                                   model.k_limit, model.layout.size)).encode()
+                             ).hexdigest()[:10]
+        comp = _compiled([model.residual_jac, model.report], tag)
+        self.compiled = comp is not None
+        rj = comp["residual_jac"] if comp else model.residual_jac
+        rep = comp["report"] if comp else model.report
+        self.nz = model.n + 1
+        self.np_ = model.layout.size
+        self._z = np.zeros(self.nz)
+        self._p = np.zeros(self.np_)
+        self._r = np.zeros(self.nz)
+        jsp = rj.sparsity_out(1)
+        self._J = np.zeros(jsp.nnz())
+        b, e = rj.buffer()
+        b.set_arg(0, memoryview(self._z))
+        b.set_arg(1, memoryview(self._p))
+        b.set_res(0, memoryview(self._r))
+        b.set_res(1, memoryview(self._J))
+        self._rj = (b, e)
+        self._rep_out = []
+        b2, e2 = rep.buffer()
+        b2.set_arg(0, memoryview(self._z))
+        b2.set_arg(1, memoryview(self._p))
+        for k in range(rep.n_out()):
+            sp = rep.sparsity_out(k)
+            arr = np.zeros(sp.nnz())
+            self._rep_out.append((model.report_names[k], arr, sp.size1(), sp.size2(),
+                                  sp.is_dense()))
+            b2.set_res(k, memoryview(arr))
+        self._rep = (b2, e2)
+        self._rep_f = rep
+
+    def resjac(self, z, p):
+        self._z[:] = z
+        self._p[:] = p
+        self._rj[1]()
+        return self._r.copy(), self._J.reshape(self.nz, self.nz, order="F").copy()
+
+    def report(self, z, p) -> dict:
+        self._z[:] = z
+        self._p[:] = p
+        self._rep[1]()
+        return {name: arr.reshape(n1, n2, order="F").copy()
+                for name, arr, n1, n2, _d in self._rep_out}

@@ -1,0 +1,485 @@
+"""Quasi-static simulation of a whole FTL execution (paper Fig. 1 A2), step by step.
+
+Each cycle (docs/mechanics.md, "The cycle"): release the first FJM; advance the
+base in sub-steps while the jammed FJMs stay in the world as rails (the body
+slides along them: friction); steer the new head with the tendons; jam the
+first FJM (it records the joint angles: its rest shape); slacken the tendons;
+for every other FJM: release, extend in sub-steps to the same depth (friction
+through the bent channels), jam.  Tendon-only mode (``tdcr``): the FJMs stay
+vented and ride along; per cycle the base advances and the tendons steer the
+head, holding it while the body advances.
+
+Every state is one equilibrium of :class:`~planner.mechanics.chain.ChainModel`
+with a duration (the time weight of the paper's "mean force while passing").
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from .chain import SAMPLE_T, ChainModel, smooth_pos
+
+_GENTLE = math.radians(10.0)
+_MODEL_CACHE: dict = {}
+
+
+def get_model(spec, n: int, n_rims: int, params) -> ChainModel:
+    """A cached :class:`ChainModel` (building one takes ~0.1 s)."""
+    key = (spec, int(n), int(n_rims), float(params.k_contact), float(params.contact_smoothing))
+    m = _MODEL_CACHE.get(key)
+    if m is None:
+        m = ChainModel(spec, n, n_rims, params.k_contact, params.contact_smoothing)
+        _MODEL_CACHE[key] = m
+    return m
+
+
+@dataclass
+class FjmState:
+    """Book-keeping of one FJM: jammed?, depth (slots from the entry), rest angles per
+    world joint (rad, recorded when jammed), jam history [(cycle, depth, rest copy)]."""
+
+    index: int
+    azimuth: float
+    jammed: bool = True
+    depth: float = 0.0
+    rest: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    history: list = field(default_factory=list)
+
+
+@dataclass
+class StateRecord:
+    """One quasi-static state: step kind, cycle index, deployed length (slots), tip route
+    arc length (m), phase (1..), duration (s), joint angles q (m_j,) rad proximal first,
+    joint contact points (m_j+1, 2) m (entry stub pole first, tip last), per-ring per-body-
+    segment force (n_rings, N) N, passing mask (n_rings, N) bool, total wall force N, the
+    largest single contact force N, tendon tension N and the equilibrium residual."""
+
+    kind: str
+    cycle: int
+    ell: float
+    tip_s: float
+    phase: int
+    duration: float
+    q: np.ndarray
+    points: np.ndarray
+    ring_force: np.ndarray
+    passing: np.ndarray
+    wall_force: float
+    peak_force: float
+    tension: float
+    residual: float
+    body_rects: np.ndarray = None
+
+
+def fjm_passage(bend, twist, psi, radius):
+    """Eq. (1): passage length (m) between channel outlets of adjacent segments."""
+    phi = np.arctan(np.tan(psi) * np.cos(twist))
+    return 2 * radius * (1 - np.cos(psi) / np.cos(phi) * np.cos(phi - bend / 2))
+
+
+def fjm_friction(spec, params, bend, azimuth_rel):
+    """Sliding friction (N) of one FJM through one joint passage of bend ``bend`` (rad,
+    >= 0), the FJM channel at ``azimuth_rel`` = channel azimuth - bend direction (rad).
+
+    ``f_base + f_theta * bend + f_off * sp(l(bend) - l(10 deg))``: grows with the bend and,
+    beyond the gentle 10 deg bend, with the excess passage length of eq. (1) (the paper's
+    "increased offset introduces additional friction", Sec. V-B)."""
+    lb = fjm_passage(bend, azimuth_rel, spec.fjm_polar, spec.cap_radius)
+    l10 = fjm_passage(_GENTLE, azimuth_rel, spec.fjm_polar, spec.cap_radius)
+    excess = smooth_pos(lb - l10, params.offset_smoothing)
+    return (params.fjm_friction_base + params.fjm_friction_per_rad * bend
+            + params.fjm_offset_friction * excess)
+
+
+class FtlSimulator:
+    """Runs one FTL execution of a planar chain along signed path bends (see module doc)."""
+
+    def __init__(self, spec, env, signed_bends, cycles, mode, params, record_rects=False):
+        self.spec, self.env, self.params = spec, env, params
+        self.L = spec.segment_length
+        self.path = np.asarray(signed_bends, float)
+        self.n_path = len(self.path)
+        self.N = min(spec.segment_count, self.n_path)
+        self.cycles = list(cycles)
+        self.mode = mode
+        self.record_rects = record_rects
+        self.rings = env.rings
+        self.model = get_model(spec, self.N, 2 * len(self.rings), params)
+        self.sl = self.model.sl
+        self.base_p = self._static_params()
+        self.ell = 0.0
+        self.z_by_body = {}     # body joint id -> angle (warm start)
+        self.wall_friction = False
+        self.fn_by_body = {}    # body segment id -> last sample contact forces (N)
+        self.phi_by_body = {}   # body segment id -> last heading (rad)
+        self.T = 0.0
+        self.records: list[StateRecord] = []
+        self.max_residual = 0.0
+        self.unconverged = 0
+        self.fjms = [FjmState(i + 1, az, rest=np.zeros(self.n_path + 1))
+                     for i, az in enumerate(spec.fjm_azimuths)]
+        if mode == "tdcr":
+            for f in self.fjms:
+                f.jammed = False
+        self.steer_on = False
+        self.steer_target = 0.0
+        self.steer_k = 1
+        self.tendon_sigma = 1.0
+        self.cycle_index = -1
+        self.riding = set()      # FJM indices carried with the body (released)
+        self.loads = None
+
+    # ------------------------------------------------------------------ params
+    def _static_params(self):
+        m, sl, p = self.model, self.sl, self.model.empty_params()
+        e = self.env.entry
+        p[sl["base"]] = [e[0], e[1], e[2]]
+        p[sl["weight"]] = self.params.segment_mass * self.env.gravity
+        del m
+        return p
+
+    def _joint_world(self):
+        """(m_j, s_first in slots, u (m_j,) world positions of the chain joints in slots)."""
+        mj = int(math.floor(self.ell + 1e-9))
+        mj = min(mj, self.N)
+        frac = self.ell - mj
+        return mj, frac, frac + np.arange(mj)
+
+    def _fjm_terms(self, u):
+        """Stiffness and stiffness-weighted rest of every FJM at chain joints u."""
+        kj, kr = self.params.k_jammed, self.params.k_released
+        Ksum = np.zeros(len(u))
+        KQ = np.zeros(len(u))
+        for f in self.fjms:
+            depth = self.ell if f.index in self.riding else f.depth
+            phi = np.clip(depth - u, 0.0, 1.0)
+            if f.jammed:
+                ext = np.zeros(self.n_path + 2)
+                nd = int(math.floor(depth + 1e-9))
+                ext[:nd] = f.rest[:nd]
+                rest = np.interp(u, np.arange(len(ext)), ext)
+                Ksum += phi * kj
+                KQ += phi * kj * rest
+            else:
+                Ksum += phi * kr
+        return Ksum, KQ
+
+    def _params(self, q_guess):
+        sl, P = self.sl, self.base_p.copy()
+        n = self.N
+        mj, frac, u = self._joint_world()
+        K = np.ones(n)
+        Q = np.zeros(n)
+        Kf, KQ = self._fjm_terms(u)
+        K[:mj] = self.params.k_body + Kf
+        Q[:mj] = KQ / K[:mj]
+        P[sl["K"]], P[sl["Q"]] = K, Q
+        on = np.zeros(n)
+        on[:mj] = 1.0
+        P[sl["seg_on"]] = on
+        P[sl["s_first"]] = frac * self.L
+        # tendon
+        tc = np.zeros(n)
+        h = np.zeros(n)
+        if mj:
+            tc[:mj] = self.params.tendon_coupling
+            k = min(self.steer_k, mj)
+            tc[mj - k: mj] = 1.0
+            h[mj - k: mj] = 1.0 / k
+        P[sl["tc"]], P[sl["h"]] = tc, h
+        P[sl["sigma"]] = self.tendon_sigma
+        P[sl["steer"]] = 1.0 if (self.steer_on and mj) else 0.0
+        P[sl["target"]] = self.steer_target
+        P[sl["Ks"]] = self.params.k_steer
+        # dead loads
+        if self.loads is not None:
+            F, mom = self.loads
+            P[sl["load_F"]] = F.ravel()
+            P[sl["load_m"]] = mom
+        return P, mj, u
+
+    def _assign(self, P, z, mj):
+        """Assign body samples to tube pieces and set wall weights (fixed during a solve)."""
+        sl, env = self.sl, self.env
+        ev = self.model.evaluate(z, P)
+        pm, phi = ev["pm"], ev["phi"].ravel()
+        S = len(SAMPLE_T)
+        tdir = np.stack([np.cos(phi), np.sin(phi)], 1)
+        X = (pm[:, None, :] + np.asarray(SAMPLE_T)[None, :, None] * self.L * tdir[:, None, :])
+        X = X[:mj].reshape(-1, 2)
+        _mj, frac, _u = self._joint_world()
+        u = frac + np.arange(mj)
+        s_guess = ((u[:, None] + np.asarray(SAMPLE_T)[None, :]) * self.L).ravel()
+        idx_a, s_a, _lat, ok = env.assign(X, s_guess=s_guess, window=0.008)
+        nS = self.N * S
+        idx = np.zeros(nS, int)
+        idx[: mj * S] = idx_a
+        s = np.zeros(nS)
+        s[: mj * S] = s_a
+        w = np.zeros(nS)
+        w[: mj * S] = ok
+        P[sl["samp_a"]] = env.pts[idx].ravel()
+        P[sl["samp_n"]] = env.nrm[idx].ravel()
+        P[sl["samp_R"]] = env.rad[idx]
+        P[sl["samp_w"]] = w
+        return idx, s
+
+    def _warm(self, mj):
+        z = np.zeros(self.N + 1)
+        for i in range(mj):
+            b = mj - 1 - i
+            z[i] = self.z_by_body.get(b, 0.0)
+        z[self.N] = self.T
+        return z
+
+    # ------------------------------------------------------------------ a state
+    def solve_state(self, kind, duration):
+        P, mj, u = self._params(None)
+        z = self._warm(mj)
+        if mj == 0:
+            self._record(kind, duration, P, z, mj, 0.0)
+            return
+        res = 0.0
+        idx_prev, _s = self._assign(P, z, mj)
+        if self.wall_friction:
+            P[self.sl["samp_F"]] = self._wall_friction_loads(P, mj)
+        for it in range(3):
+            z, res = self.model.solve(z, P)
+            if self.wall_friction and it == 0:
+                # one fixed-point update of the lagged friction with the new contacts
+                ev = self.model.evaluate(z, P)
+                S = len(SAMPLE_T)
+                for i in range(mj):
+                    self.fn_by_body[mj - 1 - i] = ev["samp_f"].ravel()[i * S:(i + 1) * S]
+                    self.phi_by_body[mj - 1 - i] = float(ev["phi"][i, 0])
+                P[self.sl["samp_F"]] = self._wall_friction_loads(P, mj)
+                z, res = self.model.solve(z, P)
+            idx, _s = self._assign(P, z, mj)
+            moved = np.abs(self.env.s[idx] - self.env.s[idx_prev])
+            if np.all(moved < 1.5e-3):
+                break
+            idx_prev = idx
+        self.max_residual = max(self.max_residual, res)
+        if res > 1e-6:
+            self.unconverged += 1
+        for i in range(mj):
+            self.z_by_body[mj - 1 - i] = float(z[i])
+        self.T = float(z[self.N])
+        self._record(kind, duration, P, z, mj, res)
+
+    def _record(self, kind, duration, P, z, mj, res):
+        ev = self.model.evaluate(z, P)
+        S0 = len(SAMPLE_T)
+        for i in range(mj):
+            self.fn_by_body[mj - 1 - i] = ev["samp_f"].ravel()[i * S0:(i + 1) * S0].copy()
+            self.phi_by_body[mj - 1 - i] = float(ev["phi"][i, 0])
+        nr = len(self.rings)
+        N = self.spec.segment_count
+        ring_force = np.zeros((nr, N))
+        passing = np.zeros((nr, N), bool)
+        e = self.env.entry
+        stub_pole = np.array([e[0], e[1]]) + P[self.sl["s_first"]][0] * np.array(
+            [math.cos(e[2]), math.sin(e[2])])
+        if mj:
+            pts = np.vstack([stub_pole[None, :], ev["pp"][:mj]])
+            tip = ev["pp"][mj - 1]
+            S = len(SAMPLE_T)
+            samp_f = ev["samp_f"].ravel()[: mj * S].reshape(mj, S)
+            tdir = np.stack([np.cos(ev["phi"][:mj, 0]), np.sin(ev["phi"][:mj, 0])], 1)
+            X = (ev["pm"][:mj, None, :] + np.asarray(SAMPLE_T)[None, :, None] * self.L
+                 * tdir[:, None, :]).reshape(-1, 2)
+            u = P[self.sl["s_first"]][0] / self.L + np.arange(mj)
+            sg = ((u[:, None] + np.asarray(SAMPLE_T)[None, :]) * self.L).ravel()
+            s_samp = self.env.assign(X, s_guess=sg, window=0.008)[1].reshape(mj, S)
+            delta = self.L / max(1, int(self.params.substeps_per_segment))
+            for k, ring in enumerate(self.rings):
+                # a flush ring of thickness w reads the wall contacts inside it; averaged
+                # over a sub-step of travel delta (anti-aliasing: hat kernel of width delta
+                # and weight w / delta, docs/mechanics.md "Checkpoint forces")
+                ker = np.clip(1.0 - np.abs(s_samp - ring.s) / delta, 0.0, None) * (
+                    ring.thickness / delta)
+                fk = (samp_f * ker).sum(1)
+                for i in range(mj):
+                    b = mj - 1 - i
+                    if b < N:
+                        ring_force[k, b] = fk[i]
+                        passing[k, b] = (s_samp[i, 0] - 0.5 * ring.thickness <= ring.s
+                                         <= s_samp[i, -1] + 0.5 * ring.thickness)
+            samp = samp_f.ravel()
+            wall = float(samp.sum())
+            peak = float(samp.max(initial=0.0))
+            tip_s = float(s_samp[-1, -1])
+            del tip
+        else:
+            pts = stub_pole[None, :]
+            wall = peak = 0.0
+            tip_s = float(self.env.project_s(stub_pole)[0])
+        phase = 1 + sum(1 for r in self.rings[1:] if tip_s >= r.s - 0.5 * r.thickness)
+        rects = None
+        if self.record_rects:
+            rects = self._rects(ev, mj, stub_pole, P)
+        self.records.append(StateRecord(
+            kind, self.cycle_index, self.ell, tip_s, phase, float(duration),
+            np.asarray(z[:mj], float).copy(), pts, ring_force, passing, wall, peak,
+            float(z[self.N]) if mj else 0.0, float(res), rects))
+
+    def _rects(self, ev, mj, stub_pole, P):
+        e = self.env.entry
+        out = []
+        s_first = float(P[self.sl["s_first"]][0])
+        if s_first > 1e-9:
+            a = np.array([e[0], e[1]])
+            out.append([a[0], a[1], e[2], s_first])
+        for i in range(mj):
+            pm = ev["pm"][i]
+            out.append([pm[0], pm[1], float(ev["phi"][i, 0]), self.L])
+        return np.asarray(out, float).reshape(-1, 4)
+
+    # ------------------------------------------------------------------ friction loads
+    def _friction_loads(self, sliders, direction):
+        """Dead loads (F (N,2), couple (N,)) of FJMs ``sliders`` (index list) sliding through
+        the joints they span, on the body (direction +1 forward/extension, -1 backward)."""
+        mj, frac, u = self._joint_world()
+        F = np.zeros((self.N, 2))
+        mom = np.zeros(self.N)
+        if mj == 0 or not sliders:
+            return F, mom
+        z = self._warm(mj)
+        q = z[:mj]
+        P, _mj, _u = self._params(None)
+        ev = self.model.evaluate(z, P)
+        phi = ev["phi"].ravel()[:mj]
+        tdir = np.stack([np.cos(phi), np.sin(phi)], 1)
+        bend = np.abs(q)
+        gam = np.where(q >= 0, 0.0, math.pi)
+        rho = self.spec.fjm_radial
+        for fi in sliders:
+            f = self.fjms[fi - 1]
+            depth = self.ell if fi in self.riding else f.depth
+            span = np.clip(depth - u, 0.0, 1.0)
+            mag = span * fjm_friction(self.spec, self.params, bend, f.azimuth - gam)
+            y = rho * math.cos(f.azimuth)
+            F[:mj] += direction * mag[:, None] * tdir
+            mom[:mj] += -y * direction * mag
+            if direction > 0:
+                # the pushed (vented) FJM is compressed by the friction distal of each joint;
+                # at a bent joint it presses the channel towards the outside of the bend
+                # with P_j |q_j| (capstan), straightening the body (Sec. V-B: "added friction
+                # can result in greater deformation of the robot from its conserved shape")
+                comp = np.cumsum(mag[::-1])[::-1] - mag
+                phib = phi - 0.5 * q
+                nrm = np.stack([-np.sin(phib), np.cos(phib)], 1)
+                F[:mj] += (-np.sign(q) * comp * bend)[:, None] * nrm
+        return F, mom
+
+    # ------------------------------------------------------------------ the cycle
+    def run(self):
+        p = self.params
+        nsub = max(1, int(p.substeps_per_segment))
+        self.solve_state("start", 0.0)
+        for ci, cyc in enumerate(self.cycles):
+            self.cycle_index = ci
+            k = int(cyc.segments)
+            m0 = int(round(self.ell))
+            target = self._cycle_target(cyc, m0, k)
+            if self.mode == "tdcr":
+                self._advance(k, nsub, sliders=())
+                self._steer(target, k)
+                continue
+            order = list(cyc.fjm_order)
+            first, rest = order[0], order[1:]
+            # step 1: release the first FJM; it rides along with the body
+            fa = self.fjms[first - 1]
+            fa.jammed = False
+            self.riding.add(first)
+            self.solve_state("release", p.switch_time)
+            # step 2: advance, jammed FJMs are rails
+            rails = [f.index for f in self.fjms if f.jammed]
+            self._advance(k, nsub, sliders=rails)
+            # step 3: steer
+            self._steer(target, k)
+            # step 4: jam the first FJM (records its rest shape)
+            self._jam(fa, ci)
+            self.solve_state("jam", p.switch_time)
+            self.steer_on = False
+            self.T = 0.0
+            self.solve_state("slack", p.steer_time)
+            # steps 5-8: the other FJMs
+            for fi in rest:
+                f = self.fjms[fi - 1]
+                f.jammed = False
+                self.solve_state("release", p.switch_time)
+                d0 = f.depth
+                dist = self.ell - d0
+                if dist > 1e-9:
+                    steps = max(1, int(math.ceil(nsub * dist - 1e-9)))
+                    for s in range(steps):
+                        self.loads = self._friction_loads([fi], +1.0)
+                        f.depth = d0 + dist * (s + 1) / steps
+                        self.solve_state("extend", dist * self.L / steps / p.fjm_speed)
+                    self.loads = None
+                self._jam(f, ci)
+                self.solve_state("jam", p.switch_time)
+        return self.records
+
+    def _cycle_target(self, cyc, m0, k):
+        """Signed tendon target (rad) of the k head joints of this cycle."""
+        del m0, k
+        return float(cyc.bend) * math.cos(float(cyc.direction))
+
+    def _advance(self, k, nsub, sliders):
+        steps = k * nsub
+        ell0 = self.ell
+        for s in range(steps):
+            if sliders:
+                self.loads = self._friction_loads(list(sliders), -1.0)
+            self.ell = min(ell0 + k * (s + 1) / steps, float(self.N))
+            self.wall_friction = True
+            self.solve_state("advance", k * self.L / steps / self.params.base_speed)
+            self.wall_friction = False
+        self.loads = None
+        self.ell = float(round(self.ell))
+
+    def _wall_friction_loads(self, P, mj):
+        """Coulomb friction of the advancing body on the walls (dead loads at the samples,
+        from the last contact forces of the same body segments): ``-mu f_n t``."""
+        S = len(SAMPLE_T)
+        F = np.zeros((self.N * S, 2))
+        mu = self.params.mu_wall
+        if mu <= 0 or not mj:
+            return F.ravel()
+        phi = np.zeros(self.N)
+        for i in range(mj):
+            phi[i] = self.phi_by_body.get(mj - 1 - i, 0.0)
+        for i in range(mj):
+            f = self.fn_by_body.get(mj - 1 - i)
+            if f is None:
+                continue
+            t = np.array([math.cos(phi[i]), math.sin(phi[i])])
+            F[i * S:(i + 1) * S] = -mu * f[:, None] * t[None, :]
+        return F.ravel()
+
+    def _steer(self, target, k):
+        e = self.params.steer_error
+        self.steer_k = k
+        self.steer_target = (1.0 - e) * target
+        self.tendon_sigma = 1.0 if target >= 0 else -1.0
+        self.steer_on = True
+        self.solve_state("steer", self.params.steer_time)
+
+    def _jam(self, f, ci):
+        mj, frac, u = self._joint_world()
+        z = self._warm(mj)
+        rest = np.zeros(self.n_path + 1)
+        for i in range(mj):
+            j = int(round(u[i]))
+            if 0 <= j <= self.n_path:
+                rest[j] = z[i]
+        f.rest = rest
+        f.depth = self.ell
+        f.jammed = True
+        self.riding.discard(f.index)
+        f.history.append((ci, f.depth, rest[:mj].copy()))

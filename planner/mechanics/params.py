@@ -1,0 +1,149 @@
+"""Parameters of the quasi-static wall-force model (versioned, package data).
+
+The fitted values live in ``planner/data/mechanics_params.json`` (written by
+``jsnake calibrate``, see ``docs/calibration.md``); every term and its source is
+described in ``docs/mechanics.md``.  All values are SI (N, m, rad, s, kg).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from dataclasses import asdict, dataclass, field, fields, replace
+from importlib import resources
+
+from ..errors import BadInputError
+
+PARAMS_FORMAT = "jsnake-mechanics-params/1"
+
+#: Parameters ``jsnake calibrate`` fits (the uncertain ones, docs/mechanics.md).
+FITTED = ("k_body", "k_jammed", "fjm_friction_per_rad", "fjm_offset_friction",
+          "steer_error", "tendon_coupling")
+
+
+@dataclass(frozen=True)
+class MechanicsParams:
+    """Model parameters (SI).  Defaults are the pre-calibration guesses.
+
+    k_body : N m/rad, rotational stiffness of one joint of the bare body (rolling caps,
+        membrane, slack tendons); rest shape straight.  Fitted.
+    k_jammed : N m/rad, rotational stiffness one jammed FJM adds to each joint it spans
+        (rest = the joint angle it was jammed at).  Fitted.
+    stiffness_ratio : jammed / released FJM stiffness (Sec. IV-A, "3400 %" -> 35).
+    fjm_friction_base : N, sliding friction of one FJM through one straight joint passage.
+    fjm_friction_per_rad : N/rad, growth of that friction with the joint bend. Fitted.
+    fjm_offset_friction : N/m, friction per metre of FJM passage length (eq. 1) beyond
+        its value at the gentle 10 deg bend ("the increased offset introduces additional
+        friction", Sec. V-B).  Fitted.
+    offset_smoothing : m, smoothing width of the max(0, .) in the offset term.
+    steer_error : fraction by which the tendon steering under-bends the head joints
+        (achieved = (1 - e) * commanded).  Fitted.
+    tendon_coupling : fraction of the tendon moment that acts on the non-head joints the
+        tendon passes (1 = ideal tendon through every joint, 0 = head only).  Fitted.
+    mu_wall : Coulomb friction coefficient body-wall while the body advances (printed
+        plastic on plastic ~0.3, assumed; lagged dead loads).
+    k_steer : N m/rad, stiffness of the position-controlled tendon drive at the steered
+        joints (tendon + motor compliance; assumed, >> k_jammed).
+    k_contact : N/m, penalty stiffness of wall/ring contact.
+    contact_smoothing : m, smoothing length of the penalty's positive part.
+    segment_mass : kg per segment (used only if the problem enables gravity).
+    nt_threshold : N, a mean force below this is reported as no touch (0).
+    substeps_per_segment : quasi-static sub-steps per segment of base advance / FJM extension.
+    base_speed, fjm_speed : m/s, advance and extension speeds (time weights of the mean).
+    steer_time : s, duration of a tendon steering step.
+    switch_time : s, jam/release time (~2 s, Sec. VI).
+    version : str; provenance : dict (how and when the values were obtained).
+    """
+
+    k_body: float = 0.03
+    k_jammed: float = 0.03
+    stiffness_ratio: float = 35.0
+    fjm_friction_base: float = 0.0
+    fjm_friction_per_rad: float = 1.6
+    fjm_offset_friction: float = 200.0
+    offset_smoothing: float = 2e-5
+    steer_error: float = 0.1
+    tendon_coupling: float = 0.05
+    mu_wall: float = 0.3
+    k_steer: float = 1.0
+    k_contact: float = 4000.0
+    contact_smoothing: float = 5e-5
+    segment_mass: float = 0.0025
+    nt_threshold: float = 0.005
+    substeps_per_segment: int = 3
+    base_speed: float = 0.005
+    fjm_speed: float = 0.005
+    steer_time: float = 1.0
+    switch_time: float = 2.0
+    version: str = "0-default"
+    provenance: dict = field(default_factory=dict, compare=False)
+
+    @property
+    def k_released(self) -> float:
+        """N m/rad, stiffness of a released (vented) FJM per joint: k_jammed / ratio."""
+        return self.k_jammed / self.stiffness_ratio
+
+    def with_values(self, **kw) -> MechanicsParams:
+        return replace(self, **kw)
+
+    def to_json(self) -> dict:
+        d = asdict(self)
+        d["format"] = PARAMS_FORMAT
+        return d
+
+    @classmethod
+    def from_json(cls, data: dict, *, file: str = "mechanics params") -> MechanicsParams:
+        if not isinstance(data, dict):
+            raise BadInputError(f"{file}: expected a JSON object of mechanics parameters.")
+        fmt = data.get("format", PARAMS_FORMAT)
+        if fmt != PARAMS_FORMAT:
+            raise BadInputError(f"{file}: format {fmt!r} is not {PARAMS_FORMAT!r}; "
+                                "regenerate it with `jsnake calibrate`.")
+        known = {f.name: f for f in fields(cls)}
+        kw = {}
+        for key, value in data.items():
+            if key == "format":
+                continue
+            if key not in known:
+                raise BadInputError(f"{file}: unknown mechanics parameter '{key}'. Known: "
+                                    f"{', '.join(sorted(known))}.")
+            if key in ("version",):
+                kw[key] = str(value)
+            elif key == "provenance":
+                kw[key] = dict(value)
+            elif key == "substeps_per_segment":
+                kw[key] = int(value)
+            else:
+                if isinstance(value, bool) or not isinstance(value, (int, float)) \
+                        or not math.isfinite(value):
+                    raise BadInputError(f"{file}: parameter '{key}' is {value!r}, expected a "
+                                        "finite number (SI units).")
+                kw[key] = float(value)
+        return cls(**kw)
+
+
+def default_params_path():
+    """The packaged parameter file (``planner/data/mechanics_params.json``)."""
+    return resources.files("planner").joinpath("data/mechanics_params.json")
+
+
+def load_params(path=None) -> MechanicsParams:
+    """Load the versioned parameters (default: the packaged, calibrated file).
+
+    Falls back to the built-in defaults (version "0-default") if the packaged
+    file does not exist yet; a given ``path`` that is missing or malformed raises
+    :class:`~planner.errors.BadInputError`.
+    """
+    if path is None:
+        res = default_params_path()
+        if not res.is_file():
+            return MechanicsParams()
+        return MechanicsParams.from_json(json.loads(res.read_text()), file=str(res))
+    try:
+        with open(path) as fh:
+            data = json.load(fh)
+    except FileNotFoundError:
+        raise BadInputError(f"{path}: mechanics parameter file not found.") from None
+    except json.JSONDecodeError as exc:
+        raise BadInputError(f"{path}: not valid JSON ({exc}).") from None
+    return MechanicsParams.from_json(data, file=str(path))

@@ -1,0 +1,1422 @@
+"""Bend angles, cycle partition and FJM order by CasADi NLP (the design card's core).
+
+After the search (``planner.search.find_path``) has found a chain that fits, this
+module picks the per-joint bends, the FTL cycle partition (how many slots each
+cycle advances) and the FJM extension order (ES1..ES4) that minimise the
+predicted wall force of the whole execution, plus a secondary execution-time
+term.  Measured choices are in ``bench/plan.md`` (``jsnake bench plan``); the
+library facts behind them in ``shared/notes/casadi-nlp.md``.
+
+Formulation
+-----------
+* **Multiple shooting.**  Per slot ``j`` the bend (2D: a signed angle kappa_j;
+  3D: a bend vector ``b_j = theta (cos gamma, sin gamma)``, no twist singularity
+  at zero bend) and the state of segment ``j`` (its distal pole and heading in
+  2D, distal pole and 3x3 frame in 3D) are decision variables, linked by one SX
+  step function ``.map``-ed inside an MX graph.  The Hessian stays banded, so
+  the solve time grows near-linearly with the number of slots.
+* **Kinematics** exactly as :func:`planner.kinematics.forward_kinematics`
+  (rolling caps, docs/conventions.md): slot 0's proximal pole is the entry, and
+  ``p_{k+1} = d_k + F_k offset(b_{k+1})``, ``F_{k+1} = F_k J(b_{k+1})``,
+  ``d_{k+1} = p_{k+1} + L F_{k+1} e3`` with K's CasADi blocks (Taylor series
+  near zero bend, so no NaN Jacobian at the straight start).
+* **Clearance.**  Three points per segment (both poles and the middle) must lie
+  in the free space shrunk by body radius + margin.  Each point has a fixed
+  *region* (the nearest tube sample's tangent line or, past a tube end, its end
+  sphere; a chamber; every obstacle's nearest face/side), written as a generic
+  quadric ``g = al |(p-a) - ((p-a).t) t|^2 + w.(p-a)`` whose data are NLP
+  *parameters*: re-assigning the regions between solves (as the notes
+  recommend) never rebuilds the solver.  Lengths inside the NLP are in mm (a
+  scaling only; the API is SI).
+* **One tendon command per cycle**: the joints steered in one cycle get equal
+  bends, through constraints ``b_{j+1} - b_j = 0`` between slots of the same
+  cycle (free otherwise).  A partition only changes constraint bounds, so one
+  built solver serves every candidate partition.
+* **Objective**: the mechanics model's predicted wall force over the execution
+  (peak through an epigraph variable, plus the mean; :class:`ForceModel`), a
+  friction cost on bends above the gentle 10 deg when sharp bends are allowed,
+  and the execution time (fewer cycles = fewer jam switches), which is constant
+  for a partition and enters the outer, discrete choice.
+* **Discrete choices** (partition, FJM order ES1..ES4) are enumerated with warm
+  starts: candidate partitions from a segmented-least-squares DP over the
+  warm-start bends at several cycle prices (plus one slot per cycle), then the
+  strategies on the best partition.  ``partitions="exhaustive"`` enumerates
+  every composition (for the measurement in ``bench/plan.md``).
+* A failed solve raises :class:`~planner.errors.SolveFailedError` carrying the
+  solver status, the violated constraints and the last iterate; there is no
+  silent fallback.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import time
+from dataclasses import dataclass, field
+
+import casadi as ca
+import numpy as np
+
+from . import kinematics as kin
+from .errors import BadInputError, SolveFailedError
+from .schedule import Cycle, estimate_duration
+
+#: FJM extension strategies (paper Sec. V-B): ESk = FJM k first, the rest in
+#: increasing index order (the paper's "CW order"; its numbering is not given).
+STRATEGIES: tuple[str, ...] = ("ES1", "ES2", "ES3", "ES4")
+
+#: Clearance sample points along each slot (fractions of the pole-to-pole length).
+#: The proximal pole is left out: it lies within the rolling-cap gap (<= 0.8 mm)
+#: of the previous slot's distal pole, and the two nearly identical constraints
+#: made IPOPT cycle (measured: 1000 iterations vs 16 on S-sharp).  With 5 mm
+#: between samples a straight segment in a tube of centreline radius >= 57 mm
+#: deviates from its sampled clearance by <= 5^2/(8 * 57) = 0.055 mm, covered by
+#: ``clearance_slack`` (0.1 mm); the independent check afterwards is exact.
+SAMPLE_T: tuple[float, ...] = (1.0 / 3.0, 2.0 / 3.0, 1.0)
+#: NLP length unit, m (positions inside the NLP are in mm).
+_S = 1e-3
+_INF = float("inf")
+
+
+def strategy_order(strategy: str, fjm_count: int = 4) -> tuple[int, ...]:
+    """FJM order of strategy ``ESk``: ``(k, k+1, ...)`` wrapping, 1-based FJM indices."""
+    s = str(strategy).upper()
+    k = int(s[2:]) if s.startswith("ES") and s[2:].isdigit() else 0
+    if not 1 <= k <= fjm_count:
+        raise BadInputError(f"unknown extension strategy {strategy!r}: use ES1..ES{fjm_count}.")
+    return tuple((k - 1 + i) % fjm_count + 1 for i in range(fjm_count))
+
+
+# =========================================================================== options / results
+@dataclass(frozen=True)
+class Weights:
+    """Objective weights (forces in mN, time in s).
+
+    peak, mean : weight of the peak and of the mean predicted wall force (per mN).
+    time : weight of the execution time (per s): secondary, about 2 mN per
+        saved 20 s cycle by default.
+    friction : weight of the friction cost above the gentle bend (per rad^2 of
+        theta^2 excess, scaled by 1/theta_gentle^2), sharp mode only.
+    approach : weight of (1 - cos) of the tip axis against the goal's approach
+        direction, when the goal has one.
+    """
+
+    peak: float = 1.0
+    mean: float = 0.5
+    time: float = 0.1
+    friction: float = 1.0
+    approach: float = 10.0
+
+
+@dataclass
+class SolveRecord:
+    """One NLP solve (one partition, one strategy): status, timings, iterate."""
+
+    partition: tuple[int, ...]
+    strategy: str
+    success: bool
+    status: str
+    iterations: int
+    solve_time_s: float
+    objective: float
+    force_peak_mN: float
+    force_mean_mN: float
+    duration_s: float
+    total: float
+    x: np.ndarray
+    reassignments: int = 0
+    violations: list = field(default_factory=list)
+    outer: int = 1
+
+    def summary(self) -> dict:
+        return {"partition": list(self.partition), "strategy": self.strategy,
+                "success": self.success, "status": self.status, "iterations": self.iterations,
+                "solve_time_s": self.solve_time_s, "objective": self.objective,
+                "force_peak_mN": self.force_peak_mN, "force_mean_mN": self.force_mean_mN,
+                "duration_s": self.duration_s, "total": self.total, "outer": self.outer}
+
+
+@dataclass
+class OptimizeResult:
+    """Result of :func:`optimize`.
+
+    status : "optimal" (or "failed" when ``raise_on_failure=False``).
+    bends : (n,) rad joint bend magnitudes; directions : (n,) rad bend directions
+        (docs/conventions.md); signed_bends : (n,) rad in 2D, else None;
+        bend_vectors : (n, 2) rad.
+    points : (n+1, 3) m on-axis joint points (kinematics.forward_kinematics).
+    cycles : list of :class:`~planner.schedule.Cycle`.
+    partition : tuple of slots per cycle.  strategy : "ES1".."ES4" (or "tdcr").
+    mode : "fjm" | "tdcr".
+    predicted : the mechanics model's ``Prediction`` of the chosen plan (or None if
+        ``simulate=False``).
+    objective : dict (force_peak_mN, force_mean_mN, duration_s, total).
+    solver : dict (name, status, iterations, build_time_s, solve_time_s of the
+        chosen solve, total_time_s, n_solves, candidates [SolveRecord.summary()]).
+    diagnostics : dict (min_clearance_m, tip_error_m, max_bend_rad, notes).
+    """
+
+    status: str
+    bends: np.ndarray
+    directions: np.ndarray
+    signed_bends: np.ndarray | None
+    bend_vectors: np.ndarray
+    points: np.ndarray
+    cycles: list
+    partition: tuple
+    strategy: str
+    mode: str
+    predicted: object
+    objective: dict
+    solver: dict
+    diagnostics: dict
+    #: other refined candidates [(partition, nlp bends)], for :func:`choose_by_simulation`
+    alternatives: list = field(default_factory=list, repr=False)
+
+
+# =========================================================================== kinematics (CasADi)
+def _step_functions(dim: int, r: float, L: float):
+    """SX functions of the chain in NLP units (mm, rad).
+
+    Returns ``(step0, step)``.  ``step0(u)`` -> (state of slot 0, samples (3x3));
+    ``step(x_prev, u)`` -> (state, samples).  2D state (dx, dy, h): distal pole and
+    heading; 3D state (d (3), F column-major (9)).  Samples are the proximal pole,
+    the middle and the distal pole (columns, 3D points, z = 0 in 2D).
+    """
+    if dim == 2:
+        u = ca.SX.sym("u", 1)
+        xp = ca.SX.sym("xp", 3)
+        h0 = ca.SX.sym("h0")
+        p0 = ca.SX.sym("p0", 2)
+
+        def e(a):
+            return ca.vertcat(ca.cos(a), ca.sin(a))
+
+        def slot(p, h):
+            d = p + L * e(h)
+            samples = ca.horzcat(*[ca.vertcat(p + (t * L) * e(h), 0) for t in SAMPLE_T])
+            return ca.vertcat(d, h), samples
+
+        x0, s0 = slot(p0, h0 + u)
+        step0 = ca.Function("step0", [p0, h0, u], [x0, s0])
+        hprev = xp[2]
+        gap = 4.0 * r * ca.sin(0.25 * u) ** 2
+        p = xp[0:2] + gap * e(hprev + 0.5 * u)
+        x1, s1 = slot(p, hprev + u)
+        return step0, ca.Function("step", [xp, u], [x1, s1])
+    u = ca.SX.sym("u", 2)
+    xp = ca.SX.sym("xp", 12)
+    F0 = ca.SX.sym("F0", 3, 3)
+    p0 = ca.SX.sym("p0", 3)
+
+    def slot(p, F):
+        d = p + L * F[:, 2]
+        samples = ca.horzcat(*[p + (t * L) * F[:, 2] for t in SAMPLE_T])
+        return ca.vertcat(d, ca.reshape(F, 9, 1)), samples
+
+    x0, s0 = slot(p0, F0 @ kin.casadi_joint_rotation(u[0], u[1]))
+    step0 = ca.Function("step0", [p0, F0, u], [x0, s0])
+    Fp = ca.reshape(xp[3:12], 3, 3)
+    p = xp[0:3] + Fp @ kin.casadi_joint_offset(u[0], u[1], r)
+    x1, s1 = slot(p, Fp @ kin.casadi_joint_rotation(u[0], u[1]))
+    return step0, ca.Function("step", [xp, u], [x1, s1])
+
+
+def _entry_args(problem):
+    """Numeric first arguments of ``step0`` (NLP units)."""
+    e = problem.entry
+    pos = np.asarray(e.position, float) / _S
+    d = np.asarray(e.direction, float)
+    if problem.dim == 2:
+        return [ca.DM(pos[:2]), float(math.atan2(d[1], d[0]))]
+    R = np.column_stack([e.reference, np.cross(d, e.reference), d])
+    return [ca.DM(pos), ca.DM(R)]
+
+
+# =========================================================================== regions
+class _Regions:
+    """Free-space regions of a problem for the NLP's fixed-assignment constraints.
+
+    Each sample point gets ``C`` constraint slots ``g = al |(p-a) - ((p-a).t)t|^2 +
+    w.(p-a)`` with bounds: slots ``0 .. c_int-1`` describe the interior region the
+    point is assigned to (the nearest tube sample's tangent line, or past a tube
+    end its end sphere; a sphere/cylinder/capsule chamber exactly, a box chamber by
+    its six planes, any other chamber by its signed distance linearised at the
+    point), the rest one per obstacle: the obstacle's signed distance linearised
+    at the point (``sd0 + n.(p - p0) >= clearance``, ``n`` its gradient), which is
+    conservative for convex obstacles and re-linearised between solves.  Numpy,
+    SI in, NLP units (mm) out.  Rows 10-12 of the parameters (bound, sign, scale)
+    let a force model form the clearance ``sign * (bound - g) * scale`` (mm).
+    """
+
+    PARAM_ROWS = 13  # a (3), t (3), al, w (3), bound, sign (+1 interior, -1 exterior), scale
+
+    def __init__(self, problem, clearance: float):
+        self.problem = problem
+        self.clr = float(clearance)  # body radius + margin + slack, m
+        tubes = []
+        for ch in problem.channels:
+            rad = np.array(ch.radius, dtype=float)
+            for cp in getattr(problem, "checkpoints", ()):
+                # a ring narrower than the tube narrows the free space around it
+                if cp.inner_radius < rad.max() and np.isfinite(cp.s):
+                    near = np.abs(np.asarray(ch.s) - cp.s) <= 0.5 * cp.thickness + 0.002
+                    rad[near] = np.minimum(rad[near], cp.inner_radius)
+            tubes.append((np.asarray(ch.points, float), np.asarray(ch.tangents, float), rad))
+        self.tubes = tubes
+        self.chambers = list(problem.chambers)
+        self.obstacles = list(problem.obstacles)
+        kinds = {c.kind for c in self.chambers}
+        self.c_int = 6 if "box" in kinds else 3 if "cylinder" in kinds else 1
+        self.C = self.c_int + len(self.obstacles)
+
+    # ---- signed distances (numpy, SI)
+    @staticmethod
+    def solid_sdf(s, P):
+        """Signed distance of P (N, 3) m to solid ``s`` (> 0 outside), via planner.geometry."""
+        from . import geometry
+        return np.asarray(geometry._solid_sdf(s, np.asarray(P, float)), float)
+
+    def _grad(self, s, P, h=1e-6):
+        g = np.zeros_like(P)
+        for k in range(3):
+            e = np.zeros(3)
+            e[k] = h
+            g[:, k] = (self.solid_sdf(s, P + e) - self.solid_sdf(s, P - e)) / (2 * h)
+        nrm = np.linalg.norm(g, axis=1, keepdims=True)
+        return g / np.maximum(nrm, 1e-12)
+
+    def _tube_candidates(self, P):
+        """Per tube: (sd (N,), a (N,3), t (N,3), rho (N,)) for points P (N, 3) m."""
+        out = []
+        for pts, tan, rad in self.tubes:
+            d2 = ((P[:, None, :] - pts[None, :, :]) ** 2).sum(-1)
+            i = np.argmin(d2, axis=1)
+            a, t, rho = pts[i], tan[i], rad[i]
+            v = P - a
+            proj = (v * t).sum(1)
+            end = ((i == 0) & (proj < 0)) | ((i == len(pts) - 1) & (proj > 0))
+            lat = v - proj[:, None] * t
+            dist = np.where(end, np.linalg.norm(v, axis=1), np.linalg.norm(lat, axis=1))
+            tt = np.where(end[:, None], 0.0, t)
+            out.append((rho - dist, a, tt, rho))
+        return out
+
+    def assign(self, P):
+        """Region constraint data for sample points P (N, 3) m.
+
+        Returns ``(params (13, N*C), lb (N*C,), ub (N*C,), key)`` in NLP units; the
+        column of sample i, slot c is ``c*N + i``.  ``key`` identifies the
+        assignment (to detect when a re-assignment changed nothing).
+        """
+        P = np.asarray(P, float)
+        N = P.shape[0]
+        C = self.C
+        prm = np.zeros((self.PARAM_ROWS, C, N))
+        lb = np.full((C, N), -_INF)
+        ub = np.full((C, N), _INF)
+        clr = self.clr
+        best = np.full(N, -_INF)
+        choice = np.full(N, -1)
+        tube = self._tube_candidates(P)
+        for k, (sd, *_rest) in enumerate(tube):
+            better = sd > best
+            best[better] = sd[better]
+            choice[better] = k
+        ch_sd = [-self.solid_sdf(s, P) for s in self.chambers]
+        for k, sd in enumerate(ch_sd):
+            better = sd > best
+            best[better] = sd[better]
+            choice[better] = len(tube) + k
+        key = [choice.copy()]
+        for c in np.unique(choice):
+            rows = np.flatnonzero(choice == c)
+            if c < len(tube):
+                _, a, t, rho = tube[c]
+                key.append(np.round(a[rows] / 1e-4))
+                self._quad(prm, ub, 0, rows, a[rows], t[rows], rho[rows] - clr, +1)
+                continue
+            s = self.chambers[c - len(tube)]
+            if s.kind == "sphere":
+                self._quad(prm, ub, 0, rows, s.center, np.zeros(3), s.radius - clr, +1)
+            elif s.kind == "cylinder":
+                z = s.rotation[:, 2]
+                self._quad(prm, ub, 0, rows, s.center, z, s.radius - clr, +1)
+                self._lin(prm, ub, 1, rows, s.center, z, s.half_length - clr, +1)
+                self._lin(prm, ub, 2, rows, s.center, -z, s.half_length - clr, +1)
+            elif s.kind == "box":
+                for ax in range(3):
+                    for sg, slot in ((1.0, 2 * ax), (-1.0, 2 * ax + 1)):
+                        self._lin(prm, ub, slot, rows, s.center, sg * s.rotation[:, ax],
+                                  s.half_extents[ax] - clr, +1)
+            else:  # capsule, prism, mesh chambers: linearised interior distance
+                n = -self._grad(s, P[rows])
+                sd0 = ch_sd[c - len(tube)][rows]
+                # sd(p) ~ sd0 - n_out.(p - p0) >= clr  <=>  n_out.(p - p0) <= sd0 - clr
+                self._lin(prm, ub, 0, rows, P[rows], n, sd0 - clr, +1)
+                key.append(np.round(P[rows] / 1e-4))
+        for k, o in enumerate(self.obstacles):
+            slot = self.c_int + k
+            rows = np.arange(N)
+            sd0 = self.solid_sdf(o, P)
+            n = self._grad(o, P)
+            # sd(p) ~ sd0 + n.(p - p0) >= clr
+            a = P
+            prm[0:3, slot, rows] = (a / _S).T
+            prm[7:10, slot, rows] = n.T
+            lo = (clr - sd0) / _S
+            lb[slot, rows] = lo
+            prm[10, slot, rows] = lo
+            prm[11, slot, rows] = -1.0
+            prm[12, slot, rows] = 1.0
+            key.append(np.round(np.concatenate([n, sd0[:, None]], 1) / 1e-3))
+        return (prm.reshape(self.PARAM_ROWS, C * N), lb.reshape(-1), ub.reshape(-1),
+                _Key(key))
+
+    @staticmethod
+    def _quad(prm, ub, slot, rows, a, t, rmax, sign):
+        """Interior squared form ``|lat|^2 <= rmax^2`` (rmax m; < 0 is infeasible)."""
+        rmax = np.broadcast_to(np.asarray(rmax, float), rows.shape)
+        prm[0:3, slot, rows] = (np.broadcast_to(a, (rows.size, 3)) / _S).T
+        prm[3:6, slot, rows] = np.broadcast_to(t, (rows.size, 3)).T
+        prm[6, slot, rows] = 1.0
+        b = np.where(rmax >= 0, (rmax / _S) ** 2, -1.0)
+        ub[slot, rows] = b
+        prm[10, slot, rows] = b
+        prm[11, slot, rows] = sign
+        prm[12, slot, rows] = 1.0 / (2.0 * np.maximum(np.abs(rmax) / _S, 1e-3))
+
+    @staticmethod
+    def _lin(prm, ub, slot, rows, a, w, bmax, sign):
+        """Interior linear form ``w.(p - a) <= bmax`` (m)."""
+        bmax = np.broadcast_to(np.asarray(bmax, float), rows.shape)
+        prm[0:3, slot, rows] = (np.broadcast_to(a, (rows.size, 3)) / _S).T
+        prm[7:10, slot, rows] = np.broadcast_to(w, (rows.size, 3)).T
+        ub[slot, rows] = bmax / _S
+        prm[10, slot, rows] = bmax / _S
+        prm[11, slot, rows] = sign
+        prm[12, slot, rows] = 1.0
+
+    def signed_distance(self, P):
+        """Numpy signed distance of P (N, 3) m to the free space (> 0 inside), m."""
+        best = np.full(P.shape[0], -_INF)
+        for sd, *_ in self._tube_candidates(P):
+            best = np.maximum(best, sd)
+        for s in self.chambers:
+            best = np.maximum(best, -self.solid_sdf(s, P))
+        for o in self.obstacles:
+            best = np.minimum(best, self.solid_sdf(o, P))
+        return best
+
+
+class _Key:
+    """Comparable assignment key (list of arrays)."""
+
+    def __init__(self, parts):
+        self.parts = parts
+
+    def __eq__(self, other):
+        return (isinstance(other, _Key) and len(self.parts) == len(other.parts)
+                and all(np.shape(a) == np.shape(b) and np.array_equal(a, b)
+                        for a, b in zip(self.parts, other.parts, strict=True)))
+
+    __hash__ = None
+
+
+# =========================================================================== force models
+@dataclass
+class NLPContext:
+    """Symbols a :class:`ForceModel` may use to build its CasADi force terms.
+
+    B : (d, n) MX bends (2D signed kappa; 3D bend vectors), rad.
+    X : (nx, n) MX segment states (NLP units: mm).
+    samples : (3, S n) MX sample points (:data:`SAMPLE_T` along each slot), mm.
+    region_g : (3n*C,) MX region constraint values; region_ub : their upper bounds
+        as a parameter (mm^2 or mm), so ``clearance`` can be formed.
+    problem, dim, n, C.
+    """
+
+    B: object
+    X: object
+    samples: object
+    region_g: object
+    problem: object
+    dim: int
+    n: int
+    C: int
+    region_params: object = None
+
+
+class ForceModel:
+    """Pluggable objective: CasADi-built predicted wall forces (mN) of an execution.
+
+    ``build(ctx)`` returns a dict: ``forces`` (K,1) MX in mN (their peak enters
+    through an epigraph variable), optionally ``mean`` (MX scalar, mN; default the
+    mean of ``forces``) and ``param`` (an MX symbol whose numeric value
+    ``values(bends, partition, strategy)`` supplies per solve, so one solver serves
+    every candidate).  ``sequential`` models are *local* models of an expensive
+    force (a linearisation about ``bends``): :meth:`ChainNLP.solve` then runs a
+    trust-region loop that re-linearises at each accepted step and measures the
+    true force with ``true_forces(bends) -> (forces (K,), mean)``.
+    """
+
+    name = "abstract"
+    sequential = False
+    expandable = True
+    #: whether the force terms depend on the FJM order (else the order is chosen by
+    #: the full simulation, :func:`choose_strategy`)
+    depends_on_strategy = False
+
+    def build(self, ctx: NLPContext) -> dict:
+        raise NotImplementedError
+
+    def values(self, bends, partition, strategy: str) -> np.ndarray:
+        return np.zeros(0)
+
+    def true_forces(self, bends):
+        raise NotImplementedError
+
+
+class MechanicsForceModel(ForceModel):
+    """The mechanics model's predicted wall force (``planner.mechanics.casadi_force_terms``,
+    planar): per stage (deployed length) the smooth peak contact force of the chain
+    jammed at the planned bends, and the mean contact force, in N.
+
+    Its CasADi graph embeds one Newton rootfinder per stage (implicit-function
+    derivatives).  An exact Hessian through it costs ~90 ms per evaluation for 12
+    slots (measured), so instead of handing it to IPOPT the NLP carries its
+    first-order model about the current bends, ``f0 + J (b - b0)`` (parameters),
+    inside a trust region, and :meth:`ChainNLP.solve` re-linearises (sequential
+    linear programming on the force, exact on the geometry).
+    """
+
+    name = "mechanics"
+    sequential = True
+    expandable = False
+
+    def __init__(self, problem, mode: str = "fjm", n: int | None = None):
+        from . import mechanics
+        n = int(n if n is not None else len(problem.reference_bends()))
+        b = ca.MX.sym("b", n)
+        t0 = time.perf_counter()
+        ft = mechanics.casadi_force_terms(problem, b, mode=mode)
+        self.ft = ft
+        sp = ft.stage_peak
+        self.K = int(sp.shape[0])
+        self.n = n
+        self._fun = ca.Function("mech", [b, ft.parameters],
+                                [sp, ca.jacobian(sp, b), ft.mean, ca.gradient(ft.mean, b)])
+        self._val = ca.Function("mech_val", [b, ft.parameters], [sp, ft.mean])
+        self._assigned_at = None
+        self.build_time_s = time.perf_counter() - t0
+
+    def _assign(self, bends):
+        b = np.asarray(bends, float).ravel()
+        if self._assigned_at is None or np.max(np.abs(b - self._assigned_at)) > 1e-3:
+            self.ft.assign(b)
+            self._assigned_at = b.copy()
+        return self.ft.parameter_values
+
+    def build(self, ctx):
+        n, K = ctx.n, self.K
+        P = ca.MX.sym("mech_lin", K + K * n + 1 + n + n + 1)
+        f0 = P[0:K]
+        Jm = ca.reshape(P[K:K + K * n], K, n)
+        m0 = P[K + K * n]
+        gm = P[K + K * n + 1:K + K * n + 1 + n]
+        b0 = P[K + K * n + 1 + n:K + K * n + 1 + 2 * n]
+        mu = P[-1]
+        d = ca.reshape(ctx.B, -1, 1) - b0
+        # proximal term (mN/rad^2, adapted by the trust-region loop): the force is far
+        # from linear at the scale of a degree (contacts switch on and off)
+        return {"forces": 1e3 * (f0 + Jm @ d), "mean": 1e3 * (m0 + ca.dot(gm, d)), "param": P,
+                "prox": 0.5 * mu * ca.sumsqr(d)}
+
+    def values(self, bends, partition, strategy):
+        b = np.asarray(bends, float).ravel()
+        pv = self._assign(b)
+        sp, J, m, g = (np.asarray(v) for v in self._fun(b, pv))
+        return np.concatenate([sp.ravel(), J.reshape(-1, order="F"), np.ravel(m), g.ravel(), b,
+                               [self.mu]])
+
+    #: proximal weight of the linearised model, mN/rad^2 (set by ChainNLP.solve)
+    mu = 1e4
+
+    def true_forces(self, bends):
+        b = np.asarray(bends, float).ravel()
+        sp, m = self._val(b, self._assign(b))
+        return 1e3 * np.asarray(sp).ravel(), 1e3 * float(np.asarray(m).ravel()[0])
+
+
+class ClearanceForceModel(ForceModel):
+    """Stand-in force model: a smooth wall-contact force from the body's offset from
+    the channel axis (used only when the mechanics core is unavailable).
+
+    Per sample ``f = k softplus((|offset| - free) / w) w`` (mN) with ``free`` the
+    clearance the body may use before it touches (half of the tube's spare
+    radius), i.e. a penalty contact that grows linearly once the body is pushed
+    within ``free`` of the wall.  This is NOT the paper's mechanics.
+    """
+
+    name = "clearance-stand-in"
+    fallback_reason = ""
+
+    def __init__(self, stiffness_mN_per_mm: float = 50.0, width_mm: float = 0.3,
+                 free_mm: float = 1.25):
+        self.k = stiffness_mN_per_mm
+        self.w = width_mm
+        self.free = free_mm
+
+    def build(self, ctx):
+        # clearance of every region slot (mm): sign * (bound - g) * scale; inactive: sign 0
+        P = ctx.region_params
+        sign, bound, scale = P[11, :].T, P[10, :].T, P[12, :].T
+        c = sign * (bound - ctx.region_g) * scale
+        z = (self.free - c) / self.w
+        # numerically safe softplus (no overflow far from the walls)
+        sp = ca.fmax(z, 0) + ca.log1p(ca.exp(-ca.fabs(z)))
+        f = self.k * self.w * sp * ca.fabs(sign)
+        return {"forces": f}
+
+
+_MECH_CACHE: dict = {}
+
+
+def default_force_model(problem, mode: str = "fjm", n: int | None = None) -> ForceModel:
+    """The mechanics model's force (2D problems; cached per problem, mode and length),
+    else the clearance stand-in (3D: the mechanics model is planar)."""
+    if problem.dim != 2:
+        return ClearanceForceModel()
+    n = int(n if n is not None else len(problem.reference_bends()))
+    key = (problem.sha256, problem.name, mode, n)
+    if key not in _MECH_CACHE:
+        try:
+            _MECH_CACHE[key] = MechanicsForceModel(problem, mode, n)
+        except Exception as exc:  # noqa: BLE001 - reported in the plan, never silent
+            fm = ClearanceForceModel()
+            fm.fallback_reason = f"mechanics force core unavailable: {type(exc).__name__}: {exc}"
+            return fm
+    return _MECH_CACHE[key]
+
+
+# =========================================================================== the NLP
+def _solver_options(solver: str, opts: dict | None, warm: bool, expand: bool = True) -> dict:
+    o: dict = {"print_time": False, "expand": bool(expand)}
+    if solver == "ipopt":
+        o["ipopt"] = {"print_level": 0, "sb": "yes", "tol": 1e-8, "constr_viol_tol": 1e-7,
+                      "acceptable_tol": 1e-6, "max_iter": 1000}
+        if warm:
+            o["ipopt"].update({"mu_init": 1e-4, "warm_start_init_point": "no"})
+    elif solver == "sqpmethod":
+        o.update({"qpsol": "qrqp", "print_header": False, "print_iteration": False,
+                  "print_status": False, "max_iter": 200, "convexify_strategy": "regularize",
+                  "qpsol_options": {"print_iter": False, "print_header": False,
+                                    "error_on_fail": False},
+                  "tol_pr": 1e-7, "tol_du": 1e-6})
+    elif solver == "feasiblesqpmethod":
+        o.update({"qpsol": "qpoases", "print_header": False, "print_iteration": False,
+                  "print_status": False, "max_iter": 200,
+                  "qpsol_options": {"printLevel": "none", "error_on_fail": False}})
+    elif solver == "blocksqp":
+        o.update({"print_header": False, "print_iteration": False, "max_iter": 300,
+                  "warmstart": False})
+    for k, v in (opts or {}).items():
+        if isinstance(v, dict) and isinstance(o.get(k), dict):
+            o[k].update(v)
+        else:
+            o[k] = v
+    return o
+
+
+class ChainNLP:
+    """The multiple-shooting NLP of one problem and one chain length (built once).
+
+    ``solve(partition, strategy, warm)`` solves for one cycle partition and FJM
+    order from a warm start and returns a :class:`SolveRecord`.
+    """
+
+    def __init__(self, problem, n: int, *, mode: str = "fjm", solver: str = "ipopt",
+                 solver_options: dict | None = None, force_model: ForceModel | None = None,
+                 weights: Weights | None = None, clearance_slack: float = 1e-4):
+        t0 = time.perf_counter()
+        if not ca.has_nlpsol(solver):
+            raise BadInputError(f"unknown NLP solver {solver!r}: CasADi provides e.g. ipopt, "
+                                "sqpmethod, blocksqp.")
+        self.problem = problem
+        self.spec = spec = problem.robot
+        self.n = n = int(n)
+        self.dim = dim = problem.dim
+        self.mode = mode
+        self.solver_name = solver
+        self.solver_options = solver_options
+        self.w = weights or Weights()
+        self.lim = problem.bend_limit
+        self.gentle = spec.bend_limit_gentle
+        self.force_model = force_model or default_force_model(problem, mode, n)
+        self.regions = _Regions(problem, spec.radius + problem.margin + clearance_slack)
+        C = self.C = self.regions.C
+        r, L = spec.cap_radius / _S, spec.segment_length / _S
+        step0, step = _step_functions(dim, r, L)
+        self.d = d = 1 if dim == 2 else 2
+        self.nx = nx = 3 if dim == 2 else 12
+        entry = _entry_args(problem)
+        B = ca.MX.sym("B", d, n)
+        X = ca.MX.sym("X", nx, n)
+        x_first, s_first = step0(*entry, B[:, 0])
+        g_dyn = [x_first - X[:, 0]]
+        samples = [s_first]
+        if n > 1:
+            Xn, Sn = step.map(n - 1)(X[:, :-1], B[:, 1:])
+            g_dyn.append(ca.reshape(Xn - X[:, 1:], -1, 1))
+            samples.append(Sn)
+        S = ca.horzcat(*samples)  # 3 x S n
+        N = len(SAMPLE_T) * n
+        # generic region constraints
+        pa = ca.SX.sym("p", 3)
+        prm = ca.SX.sym("prm", _Regions.PARAM_ROWS)
+        v = pa - prm[0:3]
+        tt = prm[3:6]
+        lat = v - ca.dot(v, tt) * tt
+        gfun = ca.Function("region", [pa, prm],
+                           [prm[6] * ca.dot(lat, lat) + ca.dot(prm[7:10], v)])  # mm^2 or mm
+        Preg = ca.MX.sym("Preg", _Regions.PARAM_ROWS, N * C)
+        g_reg = ca.reshape(gfun.map(N * C)(ca.repmat(S, 1, C), Preg), -1, 1)
+        # bends
+        g_norm = ca.reshape(ca.sum1(B * B), -1, 1) if dim == 3 else ca.MX(0, 1)
+        g_part = ca.reshape(B[:, 1:] - B[:, :-1], -1, 1) if n > 1 else ca.MX(0, 1)
+        # goal
+        tip = S[:, N - 1]
+        goal = ca.DM(np.asarray(problem.goal.position, float) / _S)
+        g_tip = ca.sumsqr(tip - goal)
+        # forces
+        ctx = NLPContext(B=B, X=X, samples=S, region_g=g_reg, problem=problem, dim=dim, n=n, C=C,
+                         region_params=Preg)
+        fm = self.force_model.build(ctx)
+        forces = ca.reshape(fm["forces"], -1, 1)
+        fparam = fm.get("param")
+        self.K = forces.shape[0]
+        fmean = fm.get("mean")
+        if fmean is None:
+            fmean = ca.sum1(forces) / max(self.K, 1)
+        tpk = ca.MX.sym("t_peak")
+        g_epi = forces - tpk
+        # objective
+        theta2 = ca.sum1(B * B)
+        excess = (theta2 - self.gentle ** 2) / self.gentle ** 2
+        fric = ca.sum2(0.5 * (excess + ca.sqrt(excess * excess + 1e-4)))
+        J_force = self.w.peak * tpk + self.w.mean * fmean + fm.get("prox", 0)
+        J = 0
+        if problem.bend_mode == "sharp" and self.w.friction:
+            J = J + self.w.friction * fric
+        appr = getattr(problem.goal, "approach", None)
+        if appr is not None and self.w.approach:
+            if dim == 2:
+                h = X[2, n - 1]
+                e3 = ca.vertcat(ca.cos(h), ca.sin(h), 0)
+            else:
+                e3 = X[9:12, n - 1]
+            J = J + self.w.approach * (1 - ca.dot(e3, ca.DM(np.asarray(appr, float))))
+        J_rest = J
+        J = J_force + J_rest
+        self._fparam_n = 0 if fparam is None else fparam.numel()
+        pars = [ca.reshape(Preg, -1, 1)] + ([ca.reshape(fparam, -1, 1)] if fparam is not None
+                                            else [])
+        xvar = ca.vertcat(ca.reshape(B, -1, 1), ca.reshape(X, -1, 1), tpk)
+        g = ca.vertcat(*g_dyn, g_reg, g_norm, g_part, g_tip, g_epi)
+        self._nlp = {"x": xvar, "p": ca.vertcat(*pars), "f": J, "g": g}
+        # index bookkeeping
+        self.ix_B = slice(0, d * n)
+        self.ix_X = slice(d * n, d * n + nx * n)
+        self.nxv = d * n + nx * n + 1
+        sizes = [nx * n, N * C, g_norm.shape[0], g_part.shape[0], 1, self.K]
+        offs = np.cumsum([0] + sizes)
+        self.ig = {name: slice(int(offs[i]), int(offs[i + 1])) for i, name in
+                   enumerate(["dyn", "reg", "norm", "part", "tip", "epi"])}
+        self.ng = int(offs[-1])
+        # helper functions (numeric)
+        self._eval = ca.Function("eval", [xvar, self._nlp["p"]],
+                                 [S, forces, g, J, tpk, fmean, J_rest], ["x", "p"],
+                                 ["S", "f", "g", "J", "t", "mean", "rest"])
+        Bn = ca.MX.sym("Bn", d, n)
+        xf, sf = step0(*entry, Bn[:, 0])
+        Xs, Ss = [xf], [sf]
+        if n > 1:
+            Xa, Sa = step.mapaccum("fk", n - 1)(xf, Bn[:, 1:])
+            Xs.append(Xa)
+            Ss.append(Sa)
+        self._fk = ca.Function("fk", [Bn], [ca.horzcat(*Xs), ca.horzcat(*Ss)])
+        self._solvers: dict = {}
+        self.build_time_s = time.perf_counter() - t0
+        self.build_time_s += self._solver(False)[1]
+
+    # ---- helpers
+    def _solver(self, warm: bool):
+        if warm not in self._solvers:
+            t0 = time.perf_counter()
+            opts = _solver_options(self.solver_name, self.solver_options, warm,
+                                   self.force_model.expandable)
+            self._solvers[warm] = ca.nlpsol(f"chain_{self.solver_name}", self.solver_name,
+                                            self._nlp, opts)
+            self._solvers[(warm, "t")] = time.perf_counter() - t0
+        return self._solvers[warm], self._solvers[(warm, "t")]
+
+    def bend_matrix(self, bends) -> np.ndarray:
+        """(d, n) bends in NLP layout from (n,) signed (2D) or (n, 2) vectors (3D)."""
+        b = np.asarray(bends, float)
+        return b.reshape(1, self.n) if self.dim == 2 else b.reshape(self.n, 2).T
+
+    def initial_x(self, bends) -> np.ndarray:
+        """A consistent primal start from per-slot bends (FK of the chain)."""
+        Bm = self.bend_matrix(bends)
+        X, _ = self._fk(Bm)
+        x = np.concatenate([Bm.reshape(-1, order="F"), np.asarray(X).reshape(-1, order="F"),
+                            [0.0]])
+        return x
+
+    def bends_of(self, x) -> np.ndarray:
+        """Per-slot bends from a primal vector: (n,) signed (2D) or (n, 2) (3D)."""
+        Bm = np.asarray(x[self.ix_B]).reshape(self.d, self.n, order="F")
+        return Bm[0].copy() if self.dim == 2 else Bm.T.copy()
+
+    def samples_of(self, x) -> np.ndarray:
+        """(S n, 3) sample points, m, from the chain FK of the bends in x."""
+        _, S = self._fk(self.bend_matrix(self.bends_of(x)))
+        return np.asarray(S).T * _S
+
+    def _bounds(self, partition, region_lb, region_ub, center=None, radius=None):
+        n, d = self.n, self.d
+        lbx = np.full(self.nxv, -_INF)
+        ubx = np.full(self.nxv, _INF)
+        lbx[self.ix_B] = -self.lim
+        ubx[self.ix_B] = self.lim
+        if center is not None and radius is not None:   # trust region on the bends
+            c = self.bend_matrix(center).reshape(-1, order="F")
+            lbx[self.ix_B] = np.maximum(lbx[self.ix_B], c - radius)
+            ubx[self.ix_B] = np.minimum(ubx[self.ix_B], c + radius)
+        lbg = np.zeros(self.ng)
+        ubg = np.zeros(self.ng)
+        lbg[self.ig["reg"]] = region_lb
+        ubg[self.ig["reg"]] = region_ub
+        if self.dim == 3:
+            lbg[self.ig["norm"]] = -_INF
+            ubg[self.ig["norm"]] = self.lim ** 2
+        same = np.zeros(max(n - 1, 0), bool)
+        j = 0
+        for k in partition:
+            same[j:j + k - 1] = True
+            j += k
+        lp = np.where(np.repeat(same, d), 0.0, -_INF)
+        up = np.where(np.repeat(same, d), 0.0, _INF)
+        lbg[self.ig["part"]] = lp
+        ubg[self.ig["part"]] = up
+        lbg[self.ig["tip"]] = -_INF
+        ubg[self.ig["tip"]] = (0.999 * self.problem.goal.tolerance / _S) ** 2
+        lbg[self.ig["epi"]] = -_INF
+        ubg[self.ig["epi"]] = 0.0
+        return lbx, ubx, lbg, ubg
+
+    def project(self, bends, partition) -> np.ndarray:
+        """Bends averaged over each cycle of ``partition`` (the warm start's projection)."""
+        b = np.asarray(bends, float).reshape(self.n, -1)
+        out = np.empty_like(b)
+        j = 0
+        for k in partition:
+            out[j:j + k] = b[j:j + k].mean(axis=0)
+            j += k
+        lim = self.lim
+        nrm = np.linalg.norm(out, axis=1)
+        scale = np.where(nrm > lim, lim / np.maximum(nrm, 1e-30), 1.0)
+        out = out * scale[:, None]
+        return out[:, 0] if self.dim == 2 else out
+
+    def solve(self, partition, strategy: str = "ES1", warm_bends=None, *, x0=None,
+              max_reassign: int = 4, max_outer: int = 10, trust: float = math.radians(1.0),
+              fparams=None) -> SolveRecord:
+        """Solve for one partition and strategy.
+
+        ``warm_bends`` (per-slot bends) or ``x0`` (a previous primal vector) is the
+        start; region assignments are refreshed from the solution until they stop
+        changing (at most ``max_reassign`` re-solves).  For a sequential force model
+        (:class:`MechanicsForceModel`) a trust-region loop (radius ``trust`` rad on
+        every bend, at most ``max_outer`` linearisations) accepts a step only when
+        the true predicted force merit decreases; ``fparams`` overrides the first
+        linearisation (screening many partitions about one point).
+        """
+        partition = tuple(int(k) for k in partition)
+        if sum(partition) != self.n or min(partition) < 1:
+            raise ValueError(f"partition {partition} does not cover {self.n} slots")
+        if x0 is None:
+            x = self.initial_x(self.project(warm_bends, partition))
+            warm = False
+        else:
+            x = np.asarray(x0, float).copy()
+            x[: self.nxv - 1] = self.initial_x(self.project(self.bends_of(x), partition))[:-1]
+            warm = True
+        fm = self.force_model
+        seq = fm.sequential
+        b0 = self.bends_of(x)
+        fpar = fm.values(b0, partition, strategy) if fparams is None else np.asarray(fparams)
+        P_reg, lb, ub, key = self.regions.assign(self.samples_of(x))
+        t_total = 0.0
+        iters = 0
+        rounds = 0
+        status = "not run"
+        success = False
+        delta = float(trust) if seq else None
+        merit = self._true_merit(x, P_reg, fpar) if seq else None
+        if seq:
+            fm.mu = self.mu0
+        outer_done = 0
+        for _outer in range(max_outer if seq else 1):
+            outer_done += 1
+            x_try = x.copy()
+            P_t, lb_t, ub_t, key_t = P_reg, lb, ub, key
+            ok = False
+            for rounds in range(max_reassign + 1):  # noqa: B007
+                p = np.concatenate([P_t.reshape(-1, order="F"), np.ravel(fpar)])
+                out = self._eval(x=x_try, p=p)
+                x_try[-1] = float(np.max(np.asarray(out["f"]))) if self.K else 0.0
+                lbx, ubx, lbg, ubg = self._bounds(partition, lb_t, ub_t, center=b0, radius=delta)
+                solver, _ = self._solver(warm)
+                t0 = time.perf_counter()
+                sol = solver(x0=x_try, p=p, lbx=lbx, ubx=ubx, lbg=lbg, ubg=ubg)
+                t_total += time.perf_counter() - t0
+                st = solver.stats()
+                iters += int(st.get("iter_count", 0) or 0)
+                status = str(st.get("return_status", "unknown"))
+                ok = bool(st.get("success", False))
+                x_try = np.asarray(sol["x"]).ravel()
+                warm = True
+                if not ok:
+                    break
+                P_n, lb_n, ub_n, key_n = self.regions.assign(self.samples_of(x_try))
+                if key_n == key_t:
+                    break
+                P_t, lb_t, ub_t, key_t = P_n, lb_n, ub_n, key_n
+            if not ok:
+                if not success:
+                    x = x_try  # report the last iterate of a failed solve
+                break
+            success = True
+            if not seq:
+                x, P_reg, lb, ub, key = x_try, P_t, lb_t, ub_t, key_t
+                break
+            # trust-region acceptance on the true force
+            p = np.concatenate([P_t.reshape(-1, order="F"), np.ravel(fpar)])
+            pred = float(self._eval(x=x_try, p=p)["J"])
+            b_new = self.bends_of(x_try)
+            new_merit = self._true_merit(x_try, P_t, None)
+            step = float(np.max(np.abs(b_new - b0))) if b_new.size else 0.0
+            pred_red = merit - pred
+            act_red = merit - new_merit
+            if act_red >= 0.1 * max(pred_red, 0.0) and act_red >= -1e-9:
+                x, P_reg, lb, ub, key = x_try, P_t, lb_t, ub_t, key_t
+                merit = new_merit
+                b0 = b_new
+                if pred_red > 0 and act_red > 0.75 * pred_red:
+                    fm.mu = max(fm.mu / 3.0, 1.0)
+                    if step > 0.9 * delta:
+                        delta = min(2 * delta, self.lim)
+                if pred_red < self.tol_merit or step < 1e-5:
+                    break
+                fpar = fm.values(b0, partition, strategy)
+            else:
+                fm.mu *= 4.0
+                delta *= 0.5
+                fpar = np.concatenate([np.ravel(fpar)[:-1], [fm.mu]])
+                if delta < 1e-5 or pred_red < self.tol_merit:
+                    break
+        p = np.concatenate([P_reg.reshape(-1, order="F"), np.ravel(fpar)])
+        out = self._eval(x=x, p=p)
+        gval = np.asarray(out["g"]).ravel()
+        lbx, ubx, lbg, ubg = self._bounds(partition, lb, ub)
+        viol = self._violations(x, gval, lbx, ubx, lbg, ubg, skip=("epi",) if seq else ())
+        if seq:
+            f, mean = fm.true_forces(self.bends_of(x))
+            obj = self.w.peak * float(np.max(f)) + self.w.mean * mean + float(out["rest"])
+        else:
+            f = np.asarray(out["f"]).ravel()
+            mean = float(out["mean"])
+            obj = float(out["J"])
+        dur = estimate_duration(self.spec, partition, mode=self.mode)
+        peak = float(np.max(f)) if np.size(f) else 0.0
+        total = obj + self.w.time * dur
+        return SolveRecord(partition=partition, strategy=strategy, success=success,
+                           status=status, iterations=iters, solve_time_s=t_total, objective=obj,
+                           force_peak_mN=peak, force_mean_mN=float(mean), duration_s=dur,
+                           total=total, x=x, reassignments=rounds, violations=viol,
+                           outer=outer_done)
+
+    #: initial proximal weight (mN/rad^2) and merit tolerance (mN) of the sequential loop
+    mu0 = 3e3
+    tol_merit = 0.05
+
+    def _true_merit(self, x, P_reg, fpar) -> float:
+        """Objective with the true (not linearised) force of a sequential model."""
+        f, mean = self.force_model.true_forces(self.bends_of(x))
+        p = np.concatenate([P_reg.reshape(-1, order="F"),
+                            np.zeros(self._fparam_n) if fpar is None else np.ravel(fpar)])
+        rest = float(self._eval(x=x, p=p)["rest"])
+        return self.w.peak * float(np.max(f)) + self.w.mean * mean + rest
+
+    def _violations(self, x, g, lbx, ubx, lbg, ubg, tol=1e-5, skip=()) -> list:
+        out = []
+        bx = np.maximum(lbx - x, x - ubx)
+        for i in np.flatnonzero(bx > tol)[:10]:
+            out.append(f"bound x[{i}] violated by {bx[i]:.3g}")
+        gv = np.maximum(lbg - g, g - ubg)
+        for name, sl in self.ig.items():
+            if name in skip:
+                continue
+            v = gv[sl]
+            if v.size and np.max(v) > tol:
+                j = int(np.argmax(v))
+                out.append(f"{name}[{j}] violated by {v[j]:.3g} (NLP units)")
+        return out
+
+
+# =========================================================================== partitions
+def all_partitions(n: int, max_len: int) -> list[tuple[int, ...]]:
+    """Every composition of n into parts 1..max_len (2^(n-1) without the cap)."""
+    out: list[tuple[int, ...]] = []
+
+    def rec(rem, acc):
+        if rem == 0:
+            out.append(tuple(acc))
+            return
+        for k in range(1, min(max_len, rem) + 1):
+            acc.append(k)
+            rec(rem - k, acc)
+            acc.pop()
+    rec(n, [])
+    return out
+
+
+def dp_partition(bends, max_len: int, price: float) -> tuple[int, ...]:
+    """Segmented least squares: the partition minimising sum over cycles of the
+    squared spread of the bends around the cycle mean (rad^2) + ``price`` per cycle.
+
+    ``bends`` (n,) or (n, d); O(n * max_len).
+    """
+    b = np.asarray(bends, float).reshape(len(bends), -1)
+    n = b.shape[0]
+    c1 = np.vstack([np.zeros((1, b.shape[1])), np.cumsum(b, 0)])
+    c2 = np.concatenate([[0.0], np.cumsum((b * b).sum(1))])
+    best = np.full(n + 1, _INF)
+    arg = np.zeros(n + 1, int)
+    best[0] = 0.0
+    for j in range(1, n + 1):
+        for k in range(1, min(max_len, j) + 1):
+            i = j - k
+            s1 = c1[j] - c1[i]
+            sse = c2[j] - c2[i] - (s1 @ s1) / k
+            v = best[i] + max(sse, 0.0) + price
+            if v < best[j] - 1e-15:
+                best[j] = v
+                arg[j] = k
+    parts = []
+    j = n
+    while j > 0:
+        parts.append(int(arg[j]))
+        j -= arg[j]
+    return tuple(reversed(parts))
+
+
+def candidate_partitions(bend_sets, max_len: int, prices=None) -> list[tuple[int, ...]]:
+    """Distinct DP partitions of every bend set in ``bend_sets`` over a range of
+    cycle prices (rad^2), plus one slot per cycle, finest first."""
+    if prices is None:
+        prices = [1e-6, 3e-5, 1e-4, 3e-4, 1e-3, 3e-3, 1e-2, 1.0]
+    seen: dict = {}
+    for bs in bend_sets:
+        n = len(bs)
+        seen.setdefault(tuple([1] * n), None)
+        for pr in prices:
+            seen.setdefault(dp_partition(bs, max_len, pr), None)
+    return sorted(seen, key=len, reverse=True)
+
+
+def cycles_from_bends(bends, partition, dim: int, order: tuple[int, ...]) -> list[Cycle]:
+    """Cycle list from per-slot bends (2D signed (n,), 3D vectors (n, 2)) and a partition."""
+    b = np.asarray(bends, float)
+    cycles = []
+    j = 0
+    for k in partition:
+        blk = b[j:j + k]
+        if dim == 2:
+            kap = float(np.mean(blk))
+            th, g = abs(kap), (math.pi if kap < 0 else 0.0)
+        else:
+            v = blk.mean(axis=0)
+            th, g = kin.from_bend_vector(v)
+            th, g = float(th), float(g)
+        cycles.append(Cycle(segments=int(k), bend=th, direction=g, fjm_order=tuple(order)))
+        j += k
+    return cycles
+
+
+def split_bends(bends, dim: int):
+    """(bend magnitudes (n,), directions (n,)) from signed (2D) or vector (3D) bends."""
+    b = np.asarray(bends, float)
+    if dim == 2:
+        return kin.signed_to_bends(b)
+    return kin.from_bend_vector(b)
+
+
+def warm_bends_from_search(problem, search_result) -> np.ndarray:
+    """Per-slot bends of a SearchResult in the NLP layout (2D signed, 3D vectors)."""
+    sb = getattr(search_result, "signed_bends", None)
+    if problem.dim == 2 and sb is not None:
+        return np.asarray(sb, float)
+    bends = np.asarray(search_result.bends, float)
+    dirs = np.asarray(search_result.directions, float)
+    if problem.dim == 2:
+        return np.where(np.cos(dirs) < 0, -bends, bends)
+    return kin.to_bend_vector(bends, dirs)
+
+
+def chain_fk(problem, bends):
+    """FKResult of per-slot bends (NLP layout) with the problem's entry pose (numpy, K's FK)."""
+    spec = problem.robot
+    if problem.dim == 2:
+        d = np.asarray(problem.entry.direction, float)
+        return kin.planar_forward_kinematics(spec, np.asarray(bends, float),
+                                             entry_xy=np.asarray(problem.entry.position)[:2],
+                                             entry_heading=math.atan2(d[1], d[0]))
+    th, g = kin.from_bend_vector(np.asarray(bends, float))
+    return kin.forward_kinematics(spec, th, g, entry_position=problem.entry.position,
+                                  entry_rotation=problem.entry.rotation)
+
+
+# =========================================================================== plans
+def naive_plan(problem, *, strategy: str = "ES1"):
+    """The naive plan: the channel centre line discretised into segments (the
+    problem's reference bends), one segment per cycle, extension strategy ES1.
+
+    Returns ``(bends (n,), directions (n,), cycles, nlp_bends)`` (rad; ``nlp_bends``
+    2D signed (n,) or 3D vectors (n, 2))."""
+    ref = np.asarray(problem.reference_bends(), float)
+    n = ref.shape[0]
+    th, g = split_bends(ref, problem.dim)
+    order = strategy_order(strategy, problem.robot.fjm_count)
+    cycles = [Cycle(segments=1, bend=float(th[j]), direction=float(g[j]), fjm_order=order)
+              for j in range(n)]
+    return th, g, cycles, ref
+
+
+def verify_plan(problem, bends, *, tol: float = 2e-5) -> dict:
+    """Independent check of a plan's chain (numpy; K's FK, P's geometry when present).
+
+    ``bends`` in the NLP layout.  Returns dict(min_clearance_m, tip_error_m,
+    max_bend_rad, violations: list[str])."""
+    fk = chain_fk(problem, bends)
+    spec = problem.robot
+    th, _ = split_bends(bends, problem.dim)
+    viol = []
+    prox, dist = fk.poles[:, 0, :], fk.poles[:, 1, :]
+    try:
+        from . import geometry
+        clr = np.asarray(geometry.segment_clearance(problem, prox, dist, spec.radius), float)
+    except NotImplementedError:
+        regs = _Regions(problem, 0.0)
+        t = np.linspace(0, 1, 31)
+        P = (prox[:, None, :] * (1 - t)[None, :, None] + dist[:, None, :] * t[None, :, None])
+        clr = regs.signed_distance(P.reshape(-1, 3)).reshape(len(prox), -1).min(1) - spec.radius
+    minc = float(np.min(clr))
+    if minc < problem.margin - tol:
+        j = int(np.argmin(clr))
+        viol.append(f"segment {j} clearance {minc * 1e3:.3f} mm < margin "
+                    f"{problem.margin * 1e3:.3f} mm")
+    tip_err = float(np.linalg.norm(fk.tip - np.asarray(problem.goal.position, float)))
+    if tip_err > problem.goal.tolerance + tol:
+        viol.append(f"tip {tip_err * 1e3:.3f} mm from the goal (tolerance "
+                    f"{problem.goal.tolerance * 1e3:.3f} mm)")
+    mb = float(np.max(th)) if th.size else 0.0
+    if mb > problem.bend_limit + 1e-7:
+        viol.append(f"bend {math.degrees(mb):.4f} deg beyond the {problem.bend_mode} limit "
+                    f"{math.degrees(problem.bend_limit):.1f} deg")
+    return {"min_clearance_m": minc, "tip_error_m": tip_err, "max_bend_rad": mb,
+            "violations": viol, "points": fk.points}
+
+
+def optimize(problem, search_result=None, mode: str = "fjm", solver: str = "ipopt", *,
+             strategy: str | None = None, partitions="dp", max_cycle_segments: int = 4,
+             weights: Weights | None = None, force_model: ForceModel | None = None,
+             solver_options: dict | None = None, warm_bends=None, simulate: bool = True,
+             raise_on_failure: bool = True, progress=None, nlp: ChainNLP | None = None,
+             refine_top: int = 2) -> OptimizeResult:
+    """Optimise bends, cycle partition and FJM order of a plan (module docstring).
+
+    Parameters
+    ----------
+    problem : Problem.
+    search_result : the search's SearchResult (the warm start); or give
+        ``warm_bends`` (NLP layout: 2D signed (n,), 3D vectors (n, 2), rad).  With
+        neither, the problem's reference bends are the start.
+    mode : "fjm" or "tdcr" (tendon-only baseline; no FJM order).
+    solver : CasADi nlpsol plugin name ("ipopt" default, "sqpmethod", "blocksqp").
+    strategy : "ES1".."ES4" to fix the FJM order, or None to choose the best.
+    partitions : "dp" (DP candidates, default), "exhaustive" (every composition
+        with parts <= max_cycle_segments), "single" (one slot per cycle) or a list
+        of partitions.
+    max_cycle_segments : most slots one cycle may advance (the freed head is
+        cantilevered on a released FJM; default 4, the paper's Fig. 3 D).
+    weights, force_model, solver_options : see :class:`Weights`, :class:`ForceModel`.
+    simulate : run the mechanics simulation of the chosen plan (``predicted``).
+    raise_on_failure : raise SolveFailedError (default) or return status "failed".
+    progress : optional callable(str) for progress lines.
+
+    Returns :class:`OptimizeResult`.  Raises SolveFailedError with status,
+    violations and the last iterate when no candidate solves.
+    """
+    t_all = time.perf_counter()
+    say = progress or (lambda _m: None)
+    if mode not in ("fjm", "tdcr"):
+        raise BadInputError(f"--mode must be 'fjm' or 'tdcr', not {mode!r}.")
+    if warm_bends is None and search_result is not None:
+        warm_bends = warm_bends_from_search(problem, search_result)
+    if warm_bends is None:
+        warm_bends = np.asarray(problem.reference_bends(), float)
+    warm_bends = np.asarray(warm_bends, float)
+    n = warm_bends.shape[0]
+    if nlp is None:
+        nlp = ChainNLP(problem, n, mode=mode, solver=solver, solver_options=solver_options,
+                       force_model=force_model, weights=weights)
+    say(f"NLP built: {n} slots, {nlp.nxv} variables, {nlp.ng} constraints, "
+        f"{nlp.build_time_s * 1e3:.0f} ms")
+    kmax = max(1, int(max_cycle_segments))
+    if isinstance(partitions, str):
+        if partitions == "dp":
+            sets = [warm_bends]
+            try:
+                ref = np.asarray(problem.reference_bends(), float)
+                if ref.shape == warm_bends.shape:
+                    sets.append(ref)
+            except Exception:  # noqa: BLE001 - reference bends are optional here
+                pass
+            cands = candidate_partitions(sets, kmax)
+        elif partitions == "exhaustive":
+            cands = all_partitions(n, kmax)
+        elif partitions == "single":
+            cands = [tuple([1] * n)]
+        else:
+            raise BadInputError(f"partitions must be 'dp', 'exhaustive', 'single' or a list, "
+                                f"not {partitions!r}.")
+    else:
+        cands = [tuple(int(k) for k in p) for p in partitions]
+    if mode == "tdcr":
+        strategies = ["tdcr"]
+    elif strategy is not None:
+        strategy_order(strategy, problem.robot.fjm_count)
+        strategies = [str(strategy).upper()]
+    else:
+        strategies = list(STRATEGIES[: problem.robot.fjm_count])
+    first = strategies[0]
+    records: list[SolveRecord] = []
+    fm = nlp.force_model
+    # stage 1: screen every candidate partition (for a sequential force model with one
+    # linearisation about the warm start, shared by all candidates)
+    fpar0 = fm.values(warm_bends, cands[0], first) if fm.sequential else None
+    screened: list[SolveRecord] = []
+    for i, part in enumerate(cands):
+        rec = nlp.solve(part, first, warm_bends, max_outer=1, fparams=fpar0)
+        records.append(rec)
+        if rec.success:
+            screened.append(rec)
+        if progress and (i < 3 or i == len(cands) - 1 or i % 50 == 0):
+            say(f"partition {i + 1}/{len(cands)} {rec.status}: {len(part)} cycles, peak "
+                f"{rec.force_peak_mN:.1f} mN, {rec.solve_time_s * 1e3:.0f} ms")
+    screened.sort(key=lambda r: r.total)
+    best: SolveRecord | None = screened[0] if screened else None
+    # stage 2: refine the best few with the full trust-region loop
+    refined: list[SolveRecord] = []
+    if fm.sequential:
+        for rec0 in screened[: max(1, int(refine_top))]:
+            rec = nlp.solve(rec0.partition, first, x0=rec0.x)
+            records.append(rec)
+            if rec.success:
+                refined.append(rec)
+            if rec.success and rec.total < best.total:
+                best = rec
+    else:
+        refined = screened[: max(1, int(refine_top))]
+        say(f"refined the best {min(len(screened), refine_top)} partition(s): "
+            f"{len(best.partition)} cycles, peak {best.force_peak_mN:.1f} mN")
+    if best is not None and len(strategies) > 1 and fm.depends_on_strategy:
+        for s in strategies[1:]:
+            rec = nlp.solve(best.partition, s, x0=best.x)
+            records.append(rec)
+            if rec.success and rec.total < best.total - 1e-9:
+                best = rec
+        say(f"strategies {', '.join(strategies)} on the best partition: {best.strategy}")
+    solver_info = {
+        "name": solver, "force_model": nlp.force_model.name,
+        "force_model_note": getattr(nlp.force_model, "fallback_reason", ""),
+        "build_time_s": nlp.build_time_s,
+        "n_solves": len(records), "n_candidates": len(cands),
+        "solve_time_total_s": float(sum(r.solve_time_s for r in records)),
+        "candidates": [r.summary() for r in records],
+    }
+    if best is None:
+        last = records[-1]
+        diag = {"status": last.status, "iterations": last.iterations,
+                "violations": last.violations,
+                "last_iterate_bends_deg": np.degrees(nlp.bends_of(last.x)).tolist(),
+                "statuses": sorted({r.status for r in records})}
+        msg = (f"the bend optimisation failed on {problem.name}: no candidate partition "
+               f"solved ({len(records)} solves; last status {last.status}; "
+               f"{'; '.join(last.violations[:3]) or 'no violation reported'}).  Check the "
+               "problem with 'jsnake check', or try another --solver.")
+        if raise_on_failure:
+            raise SolveFailedError(msg, **diag)
+        th, g = split_bends(nlp.bends_of(last.x), problem.dim)
+        return OptimizeResult("failed", th, g, None, kin.to_bend_vector(th, g),
+                              chain_fk(problem, nlp.bends_of(last.x)).points, [], (), "",
+                              mode, None, {}, {**solver_info, "status": last.status},
+                              {**diag, "message": msg})
+    bends = nlp.bends_of(best.x)
+    # snap the equal-bend cycles exactly (the NLP holds them to 1e-9)
+    bends = nlp.project(bends, best.partition)
+    check = verify_plan(problem, bends)
+    if check["violations"]:
+        diag = {"status": "verification_failed", "violations": check["violations"],
+                "last_iterate_bends_deg": np.degrees(bends).tolist()}
+        msg = (f"the optimised plan for {problem.name} failed the independent check: "
+               f"{'; '.join(check['violations'])}.")
+        if raise_on_failure:
+            raise SolveFailedError(msg, **diag)
+    th, g = split_bends(bends, problem.dim)
+    order = strategy_order(best.strategy, problem.robot.fjm_count) if mode == "fjm" else ()
+    cycles = cycles_from_bends(bends, best.partition, problem.dim, order)
+    predicted = None
+    if simulate:
+        predicted = predict(problem, th, g, cycles, mode=mode,
+                            strategy=best.strategy if mode == "fjm" else "ES1")
+    solver_info.update({"status": best.status, "iterations": best.iterations,
+                        "solve_time_s": best.solve_time_s,
+                        "total_time_s": time.perf_counter() - t_all})
+    return OptimizeResult(
+        status="optimal" if not check["violations"] else "failed",
+        bends=th, directions=g, signed_bends=bends.copy() if problem.dim == 2 else None,
+        bend_vectors=kin.to_bend_vector(th, g), points=check["points"], cycles=cycles,
+        partition=best.partition, strategy=best.strategy if mode == "fjm" else "tdcr",
+        mode=mode, predicted=predicted,
+        objective={"force_peak_mN": best.force_peak_mN, "force_mean_mN": best.force_mean_mN,
+                   "duration_s": best.duration_s, "total": best.total},
+        solver=solver_info,
+        diagnostics={"min_clearance_m": check["min_clearance_m"],
+                     "tip_error_m": check["tip_error_m"], "max_bend_rad": check["max_bend_rad"],
+                     "violations": check["violations"]},
+        alternatives=[(r.partition, nlp.project(nlp.bends_of(r.x), r.partition))
+                      for r in refined if r is not best and r.partition != best.partition])
+
+
+def predict(problem, bends, directions, cycles, *, mode: str = "fjm", strategy: str = "ES1",
+            record_rects: bool = True):
+    """The mechanics model's prediction of a plan (``planner.mechanics.simulate``), or
+    None when the mechanics model cannot simulate this problem (e.g. 3D).
+    ``record_rects=False`` skips the lambda_FTL rasterisation (faster)."""
+    try:
+        from . import mechanics
+        sim = mechanics.simulate
+    except (ImportError, AttributeError):
+        return None
+    try:
+        return sim(problem, bends, directions, cycles, mode=mode, strategy=strategy,
+                   record_rects=record_rects)
+    except BadInputError:
+        return None
+
+
+def choose_by_simulation(problem, result: OptimizeResult, strategies=None, *,
+                         weights: Weights | None = None, progress=None,
+                         shortlist: int = 2) -> OptimizeResult:
+    """Make the discrete choices with the full mechanics simulation.
+
+    The CasADi force core jams every FJM at the planned bends, so it can neither
+    tell the FJM orders apart nor see how a multi-segment cycle steers several
+    joints with one tendon command; the simulator can.  So the best refined NLP
+    candidates (``shortlist``: the chosen one and the runner-up partition) are
+    simulated with ES1 and scored like the NLP (``peak + 0.5 mean`` in mN plus the
+    time term); the winner's FJM orders ES1..ES4 are then enumerated exactly (4
+    candidates).  Returns ``result`` with the winning bends, cycles, ``strategy``
+    and ``predicted`` (with lambda_FTL); ``solver["strategies"]`` and
+    ``solver["shortlist"]`` list the simulated candidates (mN, s).  Tendon-only
+    results and problems the simulator cannot model (3D) are returned unchanged.
+    """
+    w = weights or Weights()
+    if result.status != "optimal":
+        return result
+    nf = problem.robot.fjm_count
+    fjm = result.mode == "fjm"
+    strategies = list(strategies or STRATEGIES[:nf]) if fjm else ["ES1"]
+
+    def score(pred, partition):
+        peak = 1e3 * float(pred.metrics["peak_wall_force_n"])
+        mean = 1e3 * float(pred.metrics["mean_wall_force_n"])
+        dur = estimate_duration(problem.robot, partition, mode=result.mode)
+        return w.peak * peak + w.mean * mean + w.time * dur, peak, mean, dur
+
+    cands = [(result.partition, result.signed_bends if problem.dim == 2 else
+              result.bend_vectors)] + list(result.alternatives)[: max(0, shortlist - 1)]
+    short = []
+    best = None
+    for part, nb in cands:
+        th, g = split_bends(nb, problem.dim)
+        order = strategy_order("ES1", nf) if fjm else ()
+        cycles = cycles_from_bends(nb, part, problem.dim, order)
+        t0 = time.perf_counter()
+        pred = predict(problem, th, g, cycles, mode=result.mode, strategy="ES1",
+                       record_rects=False)
+        if pred is None:
+            return result
+        sc, peak, mean, dur = score(pred, part)
+        short.append({"partition": list(part), "peak_mN": peak, "mean_mN": mean,
+                      "duration_s": dur, "score": sc, "time_s": time.perf_counter() - t0})
+        if progress:
+            progress(f"simulated {len(part)} cycles {list(part)}: peak {peak:.1f} mN, "
+                     f"mean {mean:.1f} mN")
+        if best is None or sc < best[0] - 1e-9:
+            best = (sc, part, nb, th, g, "ES1", cycles)
+    table = []
+    if fjm:
+        _, part, nb, th, g, _s, _c = best
+        for s_ in strategies:
+            if s_ == "ES1":
+                row = next(r for r in short if r["partition"] == list(part))
+                table.append({"strategy": "ES1", "peak_mN": row["peak_mN"],
+                              "mean_mN": row["mean_mN"], "time_s": row["time_s"]})
+                continue
+            order = strategy_order(s_, nf)
+            cycles = cycles_from_bends(nb, part, problem.dim, order)
+            t0 = time.perf_counter()
+            pred = predict(problem, th, g, cycles, mode="fjm", strategy=s_, record_rects=False)
+            sc, peak, mean, _dur = score(pred, part)
+            table.append({"strategy": s_, "peak_mN": peak, "mean_mN": mean,
+                          "time_s": time.perf_counter() - t0})
+            if progress:
+                progress(f"strategy {s_}: predicted peak {peak:.1f} mN, mean {mean:.1f} mN")
+            if sc < best[0] - 1e-9:
+                best = (sc, part, nb, th, g, s_, cycles)
+    _, part, nb, th, g, s_, cycles = best
+    pred = predict(problem, th, g, cycles, mode=result.mode,
+                   strategy=s_ if fjm else "ES1")
+    solver = dict(result.solver)
+    solver["strategies"] = table
+    solver["shortlist"] = short
+    obj = dict(result.objective)
+    obj["duration_s"] = estimate_duration(problem.robot, part, mode=result.mode)
+    check = verify_plan(problem, nb)
+    return dataclasses.replace(
+        result, bends=th, directions=g, signed_bends=nb.copy() if problem.dim == 2 else None,
+        bend_vectors=kin.to_bend_vector(th, g), points=check["points"], cycles=cycles,
+        partition=tuple(part), strategy=s_ if fjm else "tdcr", predicted=pred, solver=solver,
+        objective=obj,
+        diagnostics={**result.diagnostics, "min_clearance_m": check["min_clearance_m"],
+                     "tip_error_m": check["tip_error_m"],
+                     "max_bend_rad": check["max_bend_rad"],
+                     "violations": check["violations"]})
+
+
+#: Backwards-compatible name.
+choose_strategy = choose_by_simulation

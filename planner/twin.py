@@ -1,0 +1,1261 @@
+"""MuJoCo digital twin: an independent physical replay of an FTL execution.
+
+The quasi-static mechanics model (:mod:`planner.mechanics`) is our own; this
+module checks it against a physics engine nobody here wrote.  It builds an MJCF
+model of the robot in the problem's channel, replays the FTL cycles (paper
+Fig. 1 A2, steps 1-8) or a compiled hardware schedule, and measures the wall
+forces on the checkpoint rings the way the paper's rig does (Sec. V-B: single-
+axis sensors on three 20 mm rings, per-segment mean force while passing,
+highest per phase).
+
+MuJoCo is an optional dependency (``pip install jammingsnake-planner[twin]``,
+``mujoco>=4.0.1,<4.1``); it is imported lazily, and every entry point raises a
+:class:`~planner.errors.BadInputError` naming the extra when it is missing.
+
+The model (all SI: m, rad, N, s; see ``docs/twin.md`` for the rationale)
+-------------------------------------------------------------------------
+* **Body.**  Each of the ``N`` segments is a capsule of the body radius from its
+  proximal to its distal pole (the same capsule chain the clearance checks use,
+  :func:`planner.geometry.chain_clearance`).  Neighbours are joined by an exact
+  *rolling-cap* joint (docs/conventions.md): two hinges about +z, one at the
+  proximal segment's cap centre (``r`` behind its distal pole) and one at the
+  distal segment's cap centre, coupled 1:1 by a joint equality, so the distal
+  segment turns by ``theta`` while the line of centres turns by ``theta/2`` --
+  exactly the rolling of two spheres of radius ``r``.  A base carrier behind the
+  most proximal segment slides along the entry direction (position actuator).
+  Joint ``j`` is the joint at the proximal end of body segment ``j`` (``j = 0``
+  is the head's joint, ``j = N-1`` joins the base carrier).
+* **Walls.**  2D tubes become short thin boxes along both walls (inner faces on
+  the wall line, chords of <= ``wall_spacing``); the part of the wall inside a
+  checkpoint ring's axial thickness is replaced by the ring's own boxes at the
+  ring's inner radius, so every touch of a ring is a contact with a ring geom.
+  Behind the entry a frictionless straight guide (the actuator pack) holds the
+  not-yet-inserted segments straight.
+* **FJM jamming.**  Every FJM ``i`` is tracked as an object of its own: its
+  insertion (tip position along the body), whether it is jammed, and, while
+  jammed, the joint angles it captured at the moment of jamming, stored along
+  its own length.  A joint sitting at FJM coordinate ``v`` (slots behind the
+  FJM's tip) gets a spring of the jammed stiffness whose rest angle is the
+  captured rail interpolated at ``v`` -- so a jammed FJM that stays put in the
+  world while the body slides over it (paper step 2) acts as a rail, and a joint
+  jammed under-bent keeps the error.  Released FJMs and the body add springs
+  of their (low) stiffness towards straight.  Stiffness and friction are the
+  quasi-static model's calibrated parameters (:func:`params_from_mechanics`).
+* **Tendons.**  One net tendon coordinate ``p = rho_t * sum_j q_j`` (the
+  linearised eq. (1) in-plane passage length: left tendon shortens by
+  ``rho_t q`` per joint) driven by a position actuator while steering and
+  loose otherwise (Sec. III-C: "the tendons remain loose").  The distribution of
+  a pull over the joints is therefore decided by the physics (stiffness of the
+  jammed joints, walls), not prescribed.
+* **Quasi-statics.**  Masses are scaled up (joint armature) and the motion is
+  slow and damped; ring forces are low-pass filtered (centred moving average)
+  before aggregation; MuJoCo's warning counters (``data.warning``) fail the run.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, field, replace
+
+import numpy as np
+
+from .errors import BadInputError, JSnakeError
+
+#: Install hint used in every "mujoco missing" error.
+INSTALL_HINT = "pip install jammingsnake-planner[twin]"
+
+#: MuJoCo warnings that fail a replay (indices into mjtWarning).
+_FATAL_WARNINGS = ("mjWARN_CONTACTFULL", "mjWARN_CNSTRFULL", "mjWARN_BADQPOS",
+                   "mjWARN_BADQVEL", "mjWARN_BADQACC", "mjWARN_BADCTRL")
+
+
+class TwinInstabilityError(JSnakeError):
+    """The MuJoCo replay went numerically wrong (a warning fired, a NaN, ...)."""
+
+
+def _mujoco():
+    """Import mujoco lazily; BadInputError with the install hint if it is missing."""
+    try:
+        import mujoco  # noqa: PLC0415
+    except ImportError as exc:  # pragma: no cover - exercised only without the extra
+        raise BadInputError(
+            "the MuJoCo twin needs the optional 'twin' extra (mujoco>=4.0.1,<4.1), which is "
+            f"not installed: run `{INSTALL_HINT}` (or use --engine quasistatic).") from exc
+    return mujoco
+
+
+def available() -> bool:
+    """True if mujoco can be imported (the twin extra is installed)."""
+    try:
+        _mujoco()
+    except BadInputError:
+        return False
+    return True
+
+
+# ---------------------------------------------------------------------------
+# Parameters and settings
+# ---------------------------------------------------------------------------
+@dataclass(frozen=True)
+class TwinParams:
+    """Physical parameters of the twin (SI).
+
+    mech : the quasi-static model's :class:`planner.mechanics.MechanicsParams`
+        (stiffness of the body and of jammed/released FJMs, FJM channel friction,
+        steering error and tendon coupling, the no-touch threshold and the real
+        durations of every step, used as time weights of the per-segment means).
+    wall_friction : Coulomb friction body/wall.  The quasi-static model has none, so
+        the default is 0 (frictionless walls) for a like-for-like comparison.
+    """
+
+    mech: object
+    wall_friction: float = 0.0
+
+    def __getattr__(self, name):      # forward k_body, k_jammed, ... to mech
+        if name == "mech":
+            raise AttributeError(name)
+        return getattr(self.mech, name)
+
+    @property
+    def source(self) -> str:
+        return f"mechanics params version {getattr(self.mech, 'version', '?')}"
+
+
+def params_from_mechanics(mech=None, wall_friction: float = 0.0) -> TwinParams:
+    """:class:`TwinParams` sharing the quasi-static model's calibrated parameters
+    (``planner.mechanics.load_params()`` if ``mech`` is None)."""
+    if mech is None:
+        from .mechanics import load_params  # noqa: PLC0415
+        mech = load_params()
+    return TwinParams(mech=mech, wall_friction=float(wall_friction))
+
+
+@dataclass(frozen=True)
+class TwinSettings:
+    """Numerical settings of a replay (SI).  Defaults are coarse but stable.
+
+    timestep : integrator step, s.
+    advance_time, extend_time : simulated time to advance the base / extend an FJM by
+        one segment, s.
+    steer_time, switch_time, settle_time : simulated durations of a tendon steer,
+        of a jam/release switch and of the settling dwell after each step, s.  (The
+        real durations only weight the per-segment means, as in the quasi-static model.)
+    filter_window : centred moving-average window of the ring forces, s.
+    sample_every : record every k-th step.
+    wall_spacing : maximum chord length of the wall boxes, m.
+    wall_thickness : thickness of the wall boxes, m.
+    armature : added rotational inertia of every hinge, kg m^2.
+    segment_mass : kg (mass scaling: quasi-static results do not depend on it).
+    damping_ratio : joint damping as a fraction of critical (per current stiffness).
+    contact_timeconst, contact_dampratio : MuJoCo solref of every contact.
+    base_kp : base slide position gain, N/m; base_force : its force limit, N (a stalled
+        base is reported, not hidden).
+    steer_rate : 1/s, convergence rate of the tendon-tension controller; tendon_max : N,
+        the tension cap (a head blocked by a wall is reported as saturated).
+    guide_clearance : radial clearance of the straight guide behind the entry, m.
+    lock_stiffness : N m/rad added to the joints still behind the entry (the rigid stub).
+    """
+
+    timestep: float = 1.0e-3
+    advance_time: float = 0.4
+    extend_time: float = 0.2
+    steer_time: float = 0.25
+    switch_time: float = 0.03
+    settle_time: float = 0.08
+    filter_window: float = 0.03
+    sample_every: int = 4
+    wall_spacing: float = 0.002
+    wall_thickness: float = 0.002
+    armature: float = 1.0e-6
+    segment_mass: float = 0.0005
+    damping_ratio: float = 1.0
+    contact_timeconst: float = 0.004
+    contact_dampratio: float = 1.0
+    base_kp: float = 2.0e4
+    base_force: float = 20.0
+    steer_rate: float = 25.0
+    tendon_max: float = 50.0
+    guide_clearance: float = 5.0e-5
+    lock_stiffness: float = 0.3
+
+    def halved(self) -> TwinSettings:
+        """The same replay with half the time step (for convergence checks)."""
+        return replace(self, timestep=0.5 * self.timestep, sample_every=2 * self.sample_every)
+
+
+# ---------------------------------------------------------------------------
+# Geometry -> MJCF
+# ---------------------------------------------------------------------------
+@dataclass
+class TwinLayout:
+    """What :func:`build_mjcf` put where (names and indices the replay needs).
+
+    xml : the MJCF text.
+    n_segments : N.
+    ring_names : checkpoint names in problem order.
+    wall_count : number of plain wall boxes; ring_geoms[i] : names of ring i's geoms.
+    entry, direction, normal : (3,) m / unit, the entry frame in the plane.
+    """
+
+    xml: str
+    n_segments: int
+    ring_names: list
+    ring_geoms: list
+    wall_count: int
+    entry: np.ndarray
+    direction: np.ndarray
+    normal: np.ndarray
+    meta: dict = field(default_factory=dict)
+
+
+def _fmt(v) -> str:
+    return " ".join(f"{float(x):.9g}" for x in np.ravel(v))
+
+
+def _box_xml(name, a, b, side_normal, thickness, half_height, cls):
+    """A box whose inner face is the chord a-b (in the plane), extruded along -side_normal."""
+    a = np.asarray(a, float)
+    b = np.asarray(b, float)
+    t = b - a
+    length = float(np.linalg.norm(t))
+    t = t / length
+    n_out = -np.asarray(side_normal, float)         # away from the free space
+    # make the in-plane normal exactly perpendicular to the chord
+    n_out = n_out - t * float(n_out @ t)
+    n_out /= np.linalg.norm(n_out)
+    centre = 0.5 * (a + b) + 0.5 * thickness * n_out
+    zaxis = np.cross(t, n_out)
+    yaxis = np.cross(zaxis, t)
+    return (f'<geom name="{name}" class="{cls}" type="box" pos="{_fmt(centre)}" '
+            f'xyaxes="{_fmt(t)} {_fmt(yaxis)}" '
+            f'size="{0.5 * length + 0.25 * thickness:.9g} {0.5 * thickness:.9g} '
+            f'{half_height:.9g}"/>')
+
+
+def _inside_other_channel(problem, ci, pts):
+    """(M,) bool: points inside the free space of any channel other than ``ci``."""
+    inside = np.zeros(len(pts), dtype=bool)
+    for cj, ch in enumerate(problem.channels):
+        if cj == ci:
+            continue
+        d = np.linalg.norm(pts[:, None, :] - np.asarray(ch.points)[None, :, :], axis=-1)
+        k = np.argmin(d, axis=1)
+        inside |= d[np.arange(len(pts)), k] < np.asarray(ch.radius)[k] - 1e-6
+    return inside
+
+
+def _resample(ch, s_new):
+    """Centreline points, tangents and radius of channel ``ch`` at arc lengths ``s_new``."""
+    s = np.asarray(ch.s, float)
+    P = np.asarray(ch.points, float)
+    T = np.asarray(ch.tangents, float)
+    pts = np.stack([np.interp(s_new, s, P[:, k]) for k in range(3)], axis=-1)
+    tan = np.stack([np.interp(s_new, s, T[:, k]) for k in range(3)], axis=-1)
+    tan /= np.linalg.norm(tan, axis=-1, keepdims=True)
+    rad = np.interp(s_new, s, np.asarray(ch.radius, float))
+    return pts, tan, rad
+
+
+def _tube_radius_at(problem, p):
+    """Inner radius (m) of the tube whose centreline passes nearest ``p`` (None if none)."""
+    best = None
+    for ch in problem.channels:
+        d = np.linalg.norm(np.asarray(ch.points, float) - p, axis=1)
+        k = int(np.argmin(d))
+        if best is None or d[k] < best[0]:
+            best = (d[k], float(np.asarray(ch.radius)[k]))
+    return None if best is None or best[0] > 1e-3 else best[1]
+
+
+def build_mjcf(problem, *, params: TwinParams | None = None,
+               settings: TwinSettings | None = None, segment_count: int | None = None
+               ) -> TwinLayout:
+    """MJCF of the robot in the problem's channels (planar problems).
+
+    Parameters
+    ----------
+    problem : :class:`planner.problem.Problem` with ``dim == 2`` (channels in the
+        x-y plane, entry pose, checkpoints).
+    params : :class:`TwinParams` (wall friction); settings : :class:`TwinSettings`.
+    segment_count : number of body segments N (default ``problem.robot.segment_count``).
+
+    Returns a :class:`TwinLayout` (MJCF text + names).  Raises BadInputError for
+    3D problems (not supported by this version of the twin).
+    """
+    params = params or TwinParams()
+    st = settings or TwinSettings()
+    if getattr(problem, "dim", 2) != 2:
+        raise BadInputError(
+            f"{problem.file or problem.name}: the MuJoCo twin supports planar problems "
+            "(dim = 2) only in this version; use --engine quasistatic for 3D problems.")
+    spec = problem.robot
+    N = int(segment_count or spec.segment_count)
+    L = spec.segment_length
+    R = spec.radius
+    r = spec.cap_radius
+    e = np.asarray(problem.entry.position, float)
+    d = np.asarray(problem.entry.direction, float)
+    d = d / np.linalg.norm(d)
+    nrm = np.cross([0.0, 0.0, 1.0], d)          # left normal in the plane
+    hz = 2.0 * R                                 # wall half height (out of plane)
+    th = st.wall_thickness
+
+    geoms = []
+    ring_geoms = [[] for _ in problem.checkpoints]
+    # rings: two boxes each (2D), at the ring's inner radius, thickness along its axis
+    ring_spans = []                 # (centre, axis, half-thickness, lateral reach, coaxial)
+    coaxial = []
+    for ri, cp in enumerate(problem.checkpoints):
+        c = np.asarray(cp.position, float)
+        ax = np.asarray(cp.axis, float)
+        ax = ax / np.linalg.norm(ax)
+        n_r = np.cross([0.0, 0.0, 1.0], ax)
+        h = 0.5 * float(cp.thickness)
+        # a ring coaxial with its tube (same inner radius) becomes the tube's own wall
+        # chords inside its thickness (no steps); any other ring is two straight boxes
+        rad_here = _tube_radius_at(problem, c)
+        co = rad_here is not None and abs(rad_here - cp.inner_radius) < 2e-4
+        coaxial.append(co)
+        ring_spans.append((c, ax, h, float(cp.inner_radius) + 3.0 * th, co))
+        if co:
+            continue
+        for side, sgn in (("l", 1.0), ("r", -1.0)):
+            a = c + sgn * cp.inner_radius * n_r - h * ax
+            b = c + sgn * cp.inner_radius * n_r + h * ax
+            name = f"ring{ri}{side}"
+            ring_geoms[ri].append(name)
+            geoms.append(_box_xml(name, a, b, sgn * n_r, th, hz, "ring"))
+
+    def ring_of(p):
+        for ri, (c, ax, h, reach, _co) in enumerate(ring_spans):
+            dp = p - c
+            along = float(dp @ ax)
+            if abs(along) <= h + 1e-9 and np.linalg.norm(dp - along * ax) <= reach:
+                return ri
+        return -1
+
+    # channel walls
+    n_wall = 0
+    for ci, ch in enumerate(problem.channels):
+        s = np.asarray(ch.s, float)
+        npts = max(2, int(math.ceil((s[-1] - s[0]) / st.wall_spacing)) + 1)
+        grid = list(np.linspace(s[0], s[-1], npts))
+        for cp in problem.checkpoints:   # wall breaks exactly at ring faces
+            if np.isfinite(cp.s) and s[0] < cp.s < s[-1]:
+                grid += [cp.s - 0.5 * cp.thickness, cp.s + 0.5 * cp.thickness]
+        grid = np.unique(np.asarray(grid))
+        pts, tan, rad = _resample(ch, grid)
+        nl = np.cross(np.array([0.0, 0.0, 1.0])[None, :], tan)
+        for sgn, side in ((1.0, "l"), (-1.0, "r")):
+            w = pts + sgn * rad[:, None] * nl
+            mids = 0.5 * (w[1:] + w[:-1])
+            behind = ((mids - e) @ d < -1e-9) & (np.abs((mids - e) @ nrm) < R + 4 * th)
+            other = _inside_other_channel(problem, ci, mids)
+            for k in range(len(w) - 1):
+                if behind[k] or other[k]:
+                    continue
+                side_n = sgn * nl[k]
+                ri = ring_of(mids[k])
+                if ri >= 0:
+                    if coaxial[ri]:
+                        name = f"ring{ri}{side}{k}"
+                        ring_geoms[ri].append(name)
+                        geoms.append(_box_xml(name, w[k], w[k + 1], -side_n, th, hz, "ring"))
+                    continue
+                geoms.append(_box_xml(f"w{ci}{side}{k}", w[k], w[k + 1], -side_n, th, hz,
+                                      "wall"))
+                n_wall += 1
+    # straight guide behind the entry (frictionless), long enough for the whole body
+    g_len = (N + 1) * L + 2 * R
+    for sgn, side in ((1.0, "l"), (-1.0, "r")):
+        off = sgn * (R + st.guide_clearance) * nrm
+        geoms.append(_box_xml(f"guide{side}", e + off - g_len * d, e + off, -sgn * nrm, th,
+                              hz, "guide"))
+
+    # ---- the robot chain ---------------------------------------------------
+    heading = math.atan2(d[1], d[0])
+    base_pos = e - N * L * d
+    seg_I = st.segment_mass * (3 * R * R + L * L) / 12.0
+    seg_Ia = 0.5 * st.segment_mass * R * R
+    parts = []
+    close = []
+    parts.append(f'<body name="base" pos="{_fmt(base_pos)}" euler="0 0 {heading:.12g}">'
+                 f'<inertial pos="{-0.5 * L:.9g} 0 0" mass="{10 * st.segment_mass:.9g}" '
+                 f'diaginertia="{seg_Ia:.9g} {seg_I:.9g} {seg_I:.9g}"/>'
+                 '<joint name="slide" type="slide" axis="1 0 0" damping="0"/>'
+                 '<site name="tipref" pos="0 0 0"/>')
+    close.append("</body>")
+    alpha = spec.tendon_polar
+    ox_d = L - r + r * math.cos(alpha)          # distal tendon outlet, axial (segment frame)
+    ox_p = r - r * math.cos(alpha)              # proximal outlet
+    oy = r * math.sin(alpha)                    # lateral (= rho_t)
+    parts[-1] += (f'<site name="dl{N}" pos="{-r + r * math.cos(alpha):.9g} {oy:.9g} 0"/>'
+                  f'<site name="dr{N}" pos="{-r + r * math.cos(alpha):.9g} {-oy:.9g} 0"/>')
+    for j in range(N - 1, -1, -1):
+        # roll body at the proximal cap centre (r behind the parent's distal pole)
+        ppos = f"{-r:.9g} 0 0" if j == N - 1 else f"{L - r:.9g} 0 0"
+        if j == 0:    # the head: no rounded nose beyond its distal pole (a flat end)
+            rn = 0.2 * R                 # corner radius of the flat front
+            xf = L - rn
+            yf = R - rn
+            body_geom = (f'<geom name="g{j}" class="seg" type="capsule" '
+                         f'fromto="0 0 0 {L - R:.9g} 0 0" size="{R:.9g}"/>'
+                         f'<geom name="g{j}n" class="seg" type="capsule" '
+                         f'fromto="{xf:.9g} {-yf:.9g} 0 {xf:.9g} {yf:.9g} 0" size="{rn:.9g}"/>'
+                         f'<geom name="g{j}sl" class="seg" type="capsule" '
+                         f'fromto="{L - R:.9g} {yf:.9g} 0 {xf:.9g} {yf:.9g} 0" size="{rn:.9g}"/>'
+                         f'<geom name="g{j}sr" class="seg" type="capsule" '
+                         f'fromto="{L - R:.9g} {-yf:.9g} 0 {xf:.9g} {-yf:.9g} 0" '
+                         f'size="{rn:.9g}"/>')
+        else:
+            body_geom = (f'<geom name="g{j}" class="seg" type="capsule" '
+                         f'fromto="0 0 0 {L:.9g} 0 0" size="{R:.9g}"/>')
+        parts.append(f'<body name="roll{j}" pos="{ppos}">'
+                     '<inertial pos="0 0 0" mass="1e-5" diaginertia="1e-11 1e-11 1e-11"/>'
+                     f'<joint name="a{j}" class="hinge"/>'
+                     f'<body name="seg{j}" pos="{r:.9g} 0 0">'
+                     f'<inertial pos="{0.5 * L:.9g} 0 0" mass="{st.segment_mass:.9g}" '
+                     f'diaginertia="{seg_Ia:.9g} {seg_I:.9g} {seg_I:.9g}"/>'
+                     f'<joint name="b{j}" class="hinge" pos="{r:.9g} 0 0"/>'
+                     + body_geom +
+                     f'<site name="tip{j}" pos="{L:.9g} 0 0"/>'
+                     f'<site name="pl{j}" pos="{ox_p:.9g} {oy:.9g} 0"/>'
+                     f'<site name="pr{j}" pos="{ox_p:.9g} {-oy:.9g} 0"/>'
+                     f'<site name="dl{j}" pos="{ox_d:.9g} {oy:.9g} 0"/>'
+                     f'<site name="dr{j}" pos="{ox_d:.9g} {-oy:.9g} 0"/>')
+        close.append("</body></body>")
+    chain = "".join(parts) + "".join(reversed(close))
+
+    eqs = "".join(f'<joint joint1="b{j}" joint2="a{j}" polycoef="0 1 0 0 0" '
+                  'solref="0.002 1"/>' for j in range(N))
+    acts = (f'<actuator><position name="base_act" joint="slide" kp="{st.base_kp:.9g}" '
+            f'forcerange="{-st.base_force:.9g} {st.base_force:.9g}" '
+            f'kv="{2 * math.sqrt(st.base_kp * 10 * st.segment_mass):.9g}"/></actuator>')
+    g = problem.gravity
+    grav = np.zeros(3) if g is None else np.asarray(g, float)
+    mu = params.wall_friction
+    solref = f"{st.contact_timeconst:.9g} {st.contact_dampratio:.9g}"
+    xml = f"""<mujoco model="jammingsnake-twin">
+<compiler angle="radian" autolimits="true"/>
+<option timestep="{st.timestep:.9g}" gravity="{_fmt(grav)}" integrator="implicitfast"
+        cone="elliptic" solver="Newton" iterations="100" tolerance="1e-10"/>
+<size memory="32M"/>
+<default>
+  <joint armature="{st.armature:.9g}"/>
+  <default class="hinge"><joint type="hinge" axis="0 0 1" damping="0" limited="false"/></default>
+  <default class="seg"><geom contype="3" conaffinity="0" condim="3" friction="{mu:.9g} 0 0"
+      solref="{solref}" solimp="0.95 0.99 0.0005" margin="0"/></default>
+  <default class="wall"><geom contype="0" conaffinity="1" condim="3" friction="{mu:.9g} 0 0"
+      solref="{solref}" solimp="0.95 0.99 0.0005" rgba=".6 .6 .7 1"/></default>
+  <default class="ring"><geom contype="0" conaffinity="1" condim="3" friction="{mu:.9g} 0 0"
+      solref="{solref}" solimp="0.95 0.99 0.0005" rgba=".9 .3 .2 1"/></default>
+  <default class="guide"><geom contype="0" conaffinity="2" condim="1" friction="0 0 0"
+      solref="{solref}" solimp="0.95 0.99 0.0005" rgba=".3 .3 .3 .3"/></default>
+</default>
+<worldbody>
+{chr(10).join(geoms)}
+{chain}
+</worldbody>
+<equality>{eqs}</equality>
+{acts}
+</mujoco>
+"""
+    return TwinLayout(xml=xml, n_segments=N, ring_names=[cp.name for cp in problem.checkpoints],
+                      ring_geoms=ring_geoms, wall_count=n_wall, entry=e, direction=d,
+                      normal=nrm, meta={"cap_radius": r, "segment_length": L, "radius": R,
+                                        "rho_t": spec.tendon_radial})
+
+
+# ---------------------------------------------------------------------------
+# The simulation: model + FJM bookkeeping + recording
+# ---------------------------------------------------------------------------
+_GENTLE = math.radians(10.0)
+
+
+def _passage(bend, twist, psi, radius):
+    """Eq. (1) passage length (m), numpy (same formula as planner.kinematics)."""
+    phi = np.arctan(np.tan(psi) * np.cos(twist))
+    return 2 * radius * (1 - np.cos(psi) / np.cos(phi) * np.cos(phi - bend / 2))
+
+
+def fjm_friction_force(spec, mech, bend, azimuth_rel):
+    """Sliding friction (N) of one FJM through one joint passage (the quasi-static
+    model's law, docs/mechanics.md): ``f_base + f_theta * bend + f_off * sp(l - l(10 deg))``
+    with ``l`` the FJM passage length of eq. (1) at ``azimuth_rel`` = channel azimuth -
+    bend direction."""
+    lb = _passage(bend, azimuth_rel, spec.fjm_polar, spec.cap_radius)
+    l10 = _passage(_GENTLE, azimuth_rel, spec.fjm_polar, spec.cap_radius)
+    eps = float(getattr(mech, "offset_smoothing", 2e-5))
+    g = lb - l10
+    excess = 0.5 * (g + np.sqrt(g * g + eps * eps))
+    return (mech.fjm_friction_base + mech.fjm_friction_per_rad * bend
+            + mech.fjm_offset_friction * excess)
+
+
+@dataclass
+class _Fjm:
+    """Bookkeeping of one FJM.  ``ext`` = tip position relative to the head tip, in
+    slots (0 = at the head tip, < 0 behind it); ``rail_v``/``rail_q`` = captured joint
+    angles (rad) against their FJM coordinate v (slots behind the FJM tip)."""
+
+    azimuth: float
+    ext: float = 0.0
+    jammed: bool = False
+    inserted: bool = True
+    rail_v: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    rail_q: np.ndarray = field(default_factory=lambda: np.zeros(0))
+
+
+@dataclass
+class TwinRecord:
+    """One recorded sample, in the shape :func:`planner.metrics.force_table` reads.
+
+    time s; kind (step label); phase (1..); duration s (the real time this sample
+    stands for: the step's real duration split over its samples); ring_force
+    (n_rings, N) N (filtered after the run); passing (n_rings, N) bool; prox, dist
+    (N, 3) m segment poles; q (N,) rad joint bends; inserted (slots deployed);
+    wall_force N (all wall contacts); tension N.
+    """
+
+    time: float
+    kind: str
+    phase: int
+    duration: float
+    ring_force: np.ndarray
+    passing: np.ndarray
+    prox: np.ndarray
+    dist: np.ndarray
+    q: np.ndarray
+    inserted: float
+    wall_force: float
+    tension: float
+
+
+class TwinSim:
+    """A compiled twin (MuJoCo model + data) with the FJM/tendon state machine.
+
+    Built by :func:`make_sim`; the replay drives it through :meth:`release`,
+    :meth:`jam`, :meth:`advance`, :meth:`extend`, :meth:`steer`, :meth:`slack`,
+    :meth:`settle`; each steps the physics and records :class:`TwinRecord` samples.
+    """
+
+    def __init__(self, problem, params: TwinParams, settings: TwinSettings,
+                 segment_count: int | None = None):
+        mj = _mujoco()
+        self.mj = mj
+        self.problem = problem
+        self.params = params
+        self.mech = params.mech
+        self.spec = problem.robot
+        self.st = settings
+        self.layout = build_mjcf(problem, params=params, settings=settings,
+                                 segment_count=segment_count)
+        try:
+            self.m = mj.MjModel.from_xml_string(self.layout.xml)
+        except ValueError as exc:  # pragma: no cover - a bug in build_mjcf
+            raise TwinInstabilityError(f"MuJoCo rejected the generated model: {exc}") from exc
+        self.d = mj.MjData(self.m)
+        m = self.m
+        N = self.N = self.layout.n_segments
+        self.L = self.spec.segment_length
+        obj = mj.mjtObj
+
+        def nid(kind, name):
+            return mj.mj_name2id(m, kind, name)
+
+        self.ja = np.array([nid(obj.mjOBJ_JOINT, f"a{j}") for j in range(N)])
+        self.jb = np.array([nid(obj.mjOBJ_JOINT, f"b{j}") for j in range(N)])
+        self.qa, self.qb = m.jnt_qposadr[self.ja], m.jnt_qposadr[self.jb]
+        self.va, self.vb = m.jnt_dofadr[self.ja], m.jnt_dofadr[self.jb]
+        self.slide_q = m.jnt_qposadr[nid(obj.mjOBJ_JOINT, "slide")]
+        self.base_act = nid(obj.mjOBJ_ACTUATOR, "base_act")
+        self._fric = np.zeros(m.nv)
+        self.geom_seg = np.full(m.ngeom, -1, dtype=int)
+        self.geom_ring = np.full(m.ngeom, -1, dtype=int)
+        self.geom_guide = np.zeros(m.ngeom, dtype=bool)
+        for j in range(N):
+            self.geom_seg[nid(obj.mjOBJ_GEOM, f"g{j}")] = j
+        for nm in ("g0n", "g0sl", "g0sr"):
+            self.geom_seg[nid(obj.mjOBJ_GEOM, nm)] = 0
+        self.seg_geoms = [np.nonzero(self.geom_seg == j)[0] for j in range(N)]
+        for ri, names in enumerate(self.layout.ring_geoms):
+            for nm in names:
+                self.geom_ring[nid(obj.mjOBJ_GEOM, nm)] = ri
+        for nm in ("guidel", "guider"):
+            self.geom_guide[nid(obj.mjOBJ_GEOM, nm)] = True
+        self.site_tip = np.array([nid(obj.mjOBJ_SITE, f"tip{j}") for j in range(N)])
+        self.body_seg = np.array([nid(obj.mjOBJ_BODY, f"seg{j}") for j in range(N)])
+        self.body_roll = np.array([nid(obj.mjOBJ_BODY, f"roll{j}") for j in range(N)])
+        self.fjms = [_Fjm(azimuth=float(az)) for az in self.spec.fjm_azimuths]
+        self.n_rings = len(self.layout.ring_names)
+        rr = self.spec.cap_radius + 0.5 * self.L
+        self.hinge_inertia = settings.armature + settings.segment_mass * rr * rr
+        self.K = np.full(N, self.mech.k_body)
+        self.records: list[TwinRecord] = []
+        self.max_penetration = 0.0     # deepest loaded contact seen, m
+        self.max_tension = 0.0
+        self.stalls: list = []         # (cycle, shortfall m) of advances the base missed
+        self.kind = "start"
+        self.cycle = -1
+        self._weight = 0.0
+        self._buf = np.zeros(6)
+        self._steps = 0
+        self.base_target = 0.0
+        self.inserted = 0          # slots deployed (integer after each advance)
+        # tendon state: tension T >= 0 on side sigma; steering of the k head joints
+        self.T = 0.0
+        self.sigma = 1.0
+        self.steer_on = False
+        self.steer_k = 1
+        self.steer_target = 0.0
+        self.sliders: list = []    # (fjm index, direction) sliding through the body now
+        self._route = _route_s(problem)
+        self.update_springs()
+        self._update_guide()
+        mj.mj_forward(m, self.d)
+
+    # ---- state ------------------------------------------------------------
+    def joint_angles(self) -> np.ndarray:
+        """(N,) signed joint bends q_j = a_j + b_j, rad (> 0 = left turn)."""
+        q = self.d.qpos
+        return q[self.qa] + q[self.qb]
+
+    def base_slots(self) -> float:
+        """Base advance in slots (actual slide position / L)."""
+        return float(self.d.qpos[self.slide_q]) / self.L
+
+    def deployed_mask(self) -> np.ndarray:
+        """(N,) bool: joint j is past the entry (its path index >= 0)."""
+        return (self.base_slots() - 1.0 - np.arange(self.N)) > -1e-6
+
+    def _update_guide(self) -> None:
+        """Only segments whose proximal joint is still behind the entry touch the guide
+        (a deployed segment's rounded end must not be held by it)."""
+        behind = (self.base_slots() - 1.0 - np.arange(self.N)) < -1e-6
+        for j in range(self.N):
+            self.m.geom_contype[self.seg_geoms[j]] = 3 if behind[j] else 1
+
+    def update_springs(self) -> None:
+        """Set every hinge's stiffness, rest angle and damping from the FJM states
+        (combined stiffness and stiffness-weighted rest of the body and every FJM
+        spanning the joint, as in the quasi-static model)."""
+        mech = self.mech
+        N = self.N
+        K = np.full(N, float(mech.k_body))
+        Kq = np.zeros(N)
+        jv = np.arange(N) + 1.0                      # slots from the head tip to joint j
+        for f in self.fjms:
+            if not f.inserted:
+                continue
+            v = jv + f.ext
+            w = np.clip(v, 0.0, 1.0)
+            if f.jammed and f.rail_v.size:
+                rest = np.interp(v, f.rail_v, f.rail_q, left=0.0)
+                K += w * mech.k_jammed
+                Kq += w * mech.k_jammed * rest
+            else:
+                K += w * mech.k_released
+        # joints behind the entry belong to the rigid, guided stub (as in the
+        # quasi-static model): locked straight
+        behind = (self.base_slots() - 1.0 - np.arange(N)) < -1e-6
+        K = K + behind * self.st.lock_stiffness
+        self.K = K
+        ref = Kq / K
+        m = self.m
+        kh = 2.0 * K                                  # per hinge (theta = a + b)
+        m.jnt_stiffness[self.ja] = kh
+        m.jnt_stiffness[self.jb] = kh
+        m.qpos_spring[self.qa] = 0.5 * ref
+        m.qpos_spring[self.qb] = 0.5 * ref
+        damp = 2.0 * self.st.damping_ratio * np.sqrt(kh * self.hinge_inertia)
+        m.dof_damping[self.va] = damp
+        m.dof_damping[self.vb] = damp
+
+    # ---- loads applied every step -----------------------------------------
+    def _tendon_torques(self) -> np.ndarray:
+        """(N,) generalised tendon torque on every joint, N m: tension T on the head
+        joints, tendon_coupling * T on the other deployed joints (the quasi-static
+        model's steering law), times the exact eq. (1) moment arm of the active tendon
+        ``-dl/dq = sigma r sin(alpha - sigma q / 2)`` (it vanishes at q = 2 alpha, where the
+        caps touch at the tendon channel: 15 deg for the prototype)."""
+        if self.T <= 0.0:
+            return np.zeros(self.N)
+        tc = np.where(self.deployed_mask(), float(self.mech.tendon_coupling), 0.0)
+        tc[: self.steer_k] = 1.0
+        q = self.joint_angles()
+        arm = self.spec.cap_radius * np.sin(self.spec.tendon_polar - 0.5 * self.sigma * q)
+        return self.sigma * self.T * tc * arm
+
+    def _steer_update(self) -> None:
+        """Integral control of the tension so that the mean head bend reaches the target
+        (the quasi-static model's constraint h . q = target, with T its multiplier)."""
+        if not self.steer_on:
+            return
+        k = self.steer_k
+        q = self.joint_angles()[:k]
+        err = self.steer_target - float(q.mean())
+        r, alpha = self.spec.cap_radius, self.spec.tendon_polar
+        x = alpha - 0.5 * self.sigma * float(q.mean())
+        arm = max(r * math.sin(x), 1e-4)
+        # d(torque)/dT = arm; d(restoring)/dq = K + T r cos(x) / 2 (the arm shrinks as the
+        # joint bends): integral gain from that linearisation, rate steer_rate
+        stiff = float(self.K[:k].mean()) + 0.5 * self.T * r * math.cos(x)
+        gain = self.st.steer_rate * self.m.opt.timestep * stiff / arm
+        T = self.T + gain * self.sigma * err
+        if T < 0.0:          # the other tendon takes over
+            self.sigma = -self.sigma
+            T = 0.0
+        self.T = min(T, self.st.tendon_max)
+        self.max_tension = max(self.max_tension, self.T)
+
+    def _apply_loads(self, fric: bool = True) -> None:
+        """Dead loads on the body: the tendon torques (on both hinges of each rolling
+        joint, so the rolling constraint is not loaded) and the FJM channel friction of
+        the FJMs sliding through the body now (force at the joint contact point plus
+        the couple of the channel's lateral offset, as in the quasi-static model);
+        friction direction -1 = the body moves forward over the FJM."""
+        d = self.d
+        if fric:
+            self._fric[:] = 0.0
+            if self.sliders:
+                self._friction_into(self._fric)
+        d.qfrc_applied[:] = self._fric
+        tau = self._tendon_torques()
+        d.qfrc_applied[self.va] += tau
+        d.qfrc_applied[self.vb] += tau
+
+    def _friction_into(self, out: np.ndarray) -> None:
+        """Add the generalised forces of the FJM channel friction to ``out`` (nv,)."""
+        d = self.d
+        q = self.joint_angles()
+        bend = np.abs(q)
+        gam = np.where(q >= 0, 0.0, math.pi)
+        jv = np.arange(self.N) + 1.0
+        dep = self.deployed_mask()
+        rho = self.spec.fjm_radial
+        r = self.spec.cap_radius
+        F = np.zeros(self.N)
+        mom = np.zeros(self.N)
+        for i, direction in self.sliders:
+            f = self.fjms[i]
+            span = np.clip(jv + f.ext, 0.0, 1.0) * dep
+            mag = span * fjm_friction_force(self.spec, self.mech, bend, f.azimuth - gam)
+            F += direction * mag
+            mom += -rho * math.cos(f.azimuth) * direction * mag
+        for j in np.nonzero(F)[0]:
+            R = d.xmat[self.body_seg[j]].reshape(3, 3)
+            t = R[:, 0]
+            Rr = d.xmat[self.body_roll[j]].reshape(3, 3)
+            contact = d.xpos[self.body_roll[j]] + r * Rr[:, 0]
+            self.mj.mj_applyFT(self.m, d, F[j] * t, np.array([0.0, 0.0, mom[j]]), contact,
+                               int(self.body_seg[j]), out)
+
+    # ---- stepping and recording ------------------------------------------
+    def _check(self) -> None:
+        d = self.d
+        bad = {name: int(d.warning[int(getattr(self.mj.mjtWarning, name))].number)
+               for name in _FATAL_WARNINGS}
+        bad = {k: v for k, v in bad.items() if v}
+        finite = bool(np.all(np.isfinite(d.qpos)) and np.all(np.isfinite(d.qvel)))
+        if bad or not finite:
+            raise TwinInstabilityError(
+                f"MuJoCo replay became unstable at t = {d.time:.3f} s during "
+                f"'{self.kind}' of cycle {self.cycle + 1}: warnings {bad or 'none'}"
+                f"{'' if finite else ', non-finite state'}; try a smaller time step "
+                "(TwinSettings.timestep) or a slower replay.", warnings=bad,
+                time=float(d.time), step=self.kind)
+
+    def contact_forces(self) -> tuple[np.ndarray, float]:
+        """((n_rings, N) normal force of each segment on each ring, N; total normal force
+        on walls and rings, N) in the current state."""
+        d = self.d
+        F = np.zeros((self.n_rings, self.N))
+        tot = 0.0
+        for i in range(d.ncon):
+            c = d.contact[i]
+            g1, g2 = int(c.geom[0]), int(c.geom[1])
+            if self.geom_guide[g1] or self.geom_guide[g2]:
+                continue
+            self.mj.mj_contactForce(self.m, d, i, self._buf)
+            fn = max(0.0, float(self._buf[0]))
+            tot += fn
+            if fn > 0.0 and -c.dist > self.max_penetration:
+                self.max_penetration = float(-c.dist)
+            ring = max(self.geom_ring[g1], self.geom_ring[g2])
+            seg = max(self.geom_seg[g1], self.geom_seg[g2])
+            if ring >= 0 and seg >= 0:
+                F[ring, seg] += fn
+        return F, tot
+
+    def poles(self) -> tuple[np.ndarray, np.ndarray]:
+        """(N, 3) proximal and (N, 3) distal poles of every segment, m (world)."""
+        d = self.d
+        return d.xpos[self.body_seg].copy(), d.site_xpos[self.site_tip].copy()
+
+    def _record(self) -> None:
+        prox, dist = self.poles()
+        F, tot = self.contact_forces()
+        self.records.append(TwinRecord(
+            float(self.d.time), self.kind, 0, self._weight, F, None, prox, dist,
+            self.joint_angles(), self.base_slots(), tot, self.T))
+
+    def finish_records(self) -> None:
+        """Phase and passing mask of every record (vectorised, after the run): the phase
+        from the tip's route arc length (1 + rings after the first that the tip has
+        reached), passing = the ring lies between the segment's poles (+- half its
+        thickness) along the route, as in the quasi-static model."""
+        R = self.records
+        if not R:
+            return
+        prox = np.array([r.prox for r in R])
+        dist = np.array([r.dist for r in R])
+        T, N = prox.shape[:2]
+        s_p = _project_s(self._route, prox.reshape(-1, 3)).reshape(T, N)
+        s_d = _project_s(self._route, dist.reshape(-1, 3)).reshape(T, N)
+        cps = self.problem.checkpoints
+        phase = 1 + sum((s_d[:, 0] >= cp.s - 1e-9).astype(int) for cp in cps[1:])
+        dep = (np.array([r.inserted for r in R])[:, None] - 1.0 - np.arange(N)[None, :]) \
+            > -1e-6
+        for t, r in enumerate(R):
+            r.phase = int(phase[t])
+            passing = np.zeros((len(cps), N), dtype=bool)
+            for k, cp in enumerate(cps):
+                h = 0.5 * float(cp.thickness)
+                passing[k] = (s_p[t] - h <= cp.s) & (cp.s <= s_d[t] + h) & dep[t]
+            r.passing = passing
+
+    def step(self, n: int, on_step=None) -> None:
+        """Advance the physics by ``n`` steps, calling ``on_step(k)`` before each."""
+        mj = self.mj
+        for k in range(n):
+            if on_step is not None:
+                on_step(k)
+            self._steer_update()
+            self._apply_loads(fric=(k % 4 == 0))
+            mj.mj_step(self.m, self.d)
+            self._steps += 1
+            if self._steps % self.st.sample_every == 0:
+                self._record()
+            if k % 50 == 0:
+                self._check()
+        self._check()
+
+    def _nsteps(self, duration: float) -> int:
+        return max(1, int(round(duration / self.m.opt.timestep)))
+
+    def _run(self, kind: str, sim_duration: float, real_duration: float, on_step=None):
+        n = self._nsteps(sim_duration)
+        self.kind = kind
+        n_samples = max(1, n // self.st.sample_every)
+        self._weight = float(real_duration) / n_samples
+        self.step(n, on_step)
+        self._weight = 0.0
+
+    # ---- primitive actions (paper Fig. 1 A2) ------------------------------
+    def settle(self, duration: float | None = None) -> None:
+        """Quasi-static settling after a step (zero time weight)."""
+        self._run(self.kind + " settle", self.st.settle_time if duration is None else duration,
+                  0.0)
+
+    def release(self, i: int) -> None:
+        """Vent FJM ``i`` (0-based): it becomes soft and forgets its shape."""
+        f = self.fjms[i]
+        f.jammed = False
+        f.rail_v = np.zeros(0)
+        f.rail_q = np.zeros(0)
+        self.update_springs()
+        self._run("release", self.st.switch_time, self.mech.switch_time)
+        self.settle()
+
+    def jam(self, i: int) -> None:
+        """Vacuum FJM ``i``: it captures the current angles of the joints it spans."""
+        f = self.fjms[i]
+        q = self.joint_angles()
+        v = np.arange(self.N) + 1.0 + f.ext
+        keep = v > 1e-9
+        vv, qq = v[keep], q[keep]
+        order = np.argsort(vv)
+        vv, qq = vv[order], qq[order]
+        if vv.size:     # straight tail between the FJM tip and the first spanned joint
+            vv = np.concatenate([[vv[0] - 1.0], vv])
+            qq = np.concatenate([[0.0], qq])
+        f.rail_v, f.rail_q = vv, qq
+        f.jammed = True
+        self.update_springs()
+        self._run("jam", self.st.switch_time, self.mech.switch_time)
+        self.settle()
+
+    def advance(self, slots: int, rails=()) -> None:
+        """Advance the base by ``slots`` segment lengths (smooth ramp).  FJMs in ``rails``
+        (jammed, 0-based) stay put in the world (retracted at the base speed, paper step 2)
+        and the body slides over them (friction); the others ride with the body."""
+        n = self._nsteps(abs(slots) * self.st.advance_time)
+        a0 = self.base_target
+        b0 = self.base_slots()
+        ext0 = [f.ext for f in self.fjms]
+        fixed = list(rails)
+        self.sliders = [(i, -1.0) for i in fixed]
+
+        def on_step(k):
+            s = 0.5 - 0.5 * math.cos(math.pi * (k + 1) / n)
+            self.base_target = a0 + s * slots * self.L
+            self.d.ctrl[self.base_act] = self.base_target
+            moved = self.base_slots() - b0
+            for i in fixed:
+                self.fjms[i].ext = ext0[i] - moved
+            if k % 4 == 0:
+                self.update_springs()
+                self._update_guide()
+
+        self._run("advance", n * self.m.opt.timestep,
+                  slots * self.L / self.mech.base_speed, on_step)
+        self.sliders = []
+        short = (a0 + slots * self.L) - float(self.d.qpos[self.slide_q])
+        if abs(short) > 0.05 * self.L:
+            self.stalls.append((self.cycle + 1, float(short)))
+        self.inserted += slots
+        for i in fixed:
+            self.fjms[i].ext = ext0[i] - slots      # exactly one slot per slot advanced
+        self.update_springs()
+        self._update_guide()
+        self.settle()
+
+    def extend(self, i: int, target_ext: float = 0.0) -> None:
+        """Move FJM ``i`` (released) to tip position ``target_ext`` slots (0 = head tip);
+        its friction in the bent channels drags the body along."""
+        f = self.fjms[i]
+        e0 = f.ext
+        dist = target_ext - e0
+        if abs(dist) < 1e-9:
+            return
+        n = self._nsteps(abs(dist) * self.st.extend_time)
+        self.sliders = [(i, 1.0 if dist > 0 else -1.0)]
+
+        def on_step(k):
+            f.ext = e0 + dist * (k + 1) / n
+            if k % 4 == 0:
+                self.update_springs()
+
+        self._run("extend", n * self.m.opt.timestep,
+                  abs(dist) * self.L / self.mech.fjm_speed, on_step)
+        self.sliders = []
+        f.ext = target_ext
+        self.update_springs()
+        self.settle()
+
+    def steer(self, signed_target: float, k: int) -> None:
+        """Tendons steer the ``k`` head joints to a mean bend of (1 - steer_error) *
+        ``signed_target`` rad and hold it (tension controlled)."""
+        e = float(self.mech.steer_error)
+        target = (1.0 - e) * float(signed_target)
+        head = float(self.joint_angles()[: int(k)].mean())
+        # pull the tendon on the side the head must turn to (a straight target from a
+        # bent head needs the opposite tendon); a held tension keeps its side
+        new_sigma = 1.0 if target - head >= 0 else -1.0
+        if self.T <= 0.0 or new_sigma != self.sigma:
+            self.T = 0.0
+            self.sigma = new_sigma
+        self.steer_k = int(k)
+        self.steer_target = target
+        self.steer_on = True
+        self._run("steer", self.st.steer_time, self.mech.steer_time)
+        self.settle()
+
+    def slack(self) -> None:
+        """Tendons go loose (Sec. III-C)."""
+        self.steer_on = False
+        self.T = 0.0
+        self._run("slack", self.st.switch_time, self.mech.steer_time)
+        self.settle()
+
+
+def _project_s(route, pts, chunk: int = 4096) -> np.ndarray:
+    """Route arc length (m) of the nearest route point of each of ``pts`` (M, 3), plus
+    the tangential offset from it."""
+    s_route, p_route, t_route = route
+    pts = np.atleast_2d(pts)[:, :2]
+    out = np.empty(len(pts))
+    P = p_route[:, :2]
+    for a in range(0, len(pts), chunk):
+        x = pts[a: a + chunk]
+        d2 = ((x[:, None, :] - P[None, :, :]) ** 2).sum(-1)
+        k = np.argmin(d2, axis=1)
+        out[a: a + chunk] = s_route[k] + ((x - P[k]) * t_route[k]).sum(1)
+    return out
+
+
+def _route_s(problem, ds: float = 0.001):
+    """(s (M,), points (M, 3), unit tangents (M, 2)) of the reference route, for
+    arc-length look-ups."""
+    try:
+        s, pts, _ = problem.centreline(ds=ds)
+        s, pts = np.asarray(s, float), np.asarray(pts, float)
+    except NotImplementedError:
+        s = np.concatenate([np.asarray(c.s, float) for c in problem.channels])
+        pts = np.concatenate([np.asarray(c.points, float) for c in problem.channels])
+    t = np.gradient(pts[:, :2], axis=0)
+    t /= np.maximum(np.linalg.norm(t, axis=1, keepdims=True), 1e-15)
+    return s, pts, t
+
+
+# ---------------------------------------------------------------------------
+# Replay of FTL cycles
+# ---------------------------------------------------------------------------
+def signed_bends(bends, directions=None) -> np.ndarray:
+    """2D signed bends (n,) rad from magnitudes and directions (gamma 0 = left, pi = right)."""
+    b = np.asarray(bends, float)
+    if directions is None:
+        return b.copy()
+    return b * np.cos(np.asarray(directions, float))
+
+
+def _strategy_order(strategy: str, fjm_count: int = 4) -> tuple:
+    s = str(strategy).upper()
+    if not (s.startswith("ES") and s[2:].isdigit() and 1 <= int(s[2:]) <= fjm_count):
+        raise BadInputError(f"unknown extension strategy {strategy!r}: use ES1..ES{fjm_count}.")
+    k = int(s[2:])
+    return tuple(((k - 1 + i) % fjm_count) + 1 for i in range(fjm_count))
+
+
+def default_cycles(kappa, strategy: str = "ES1", fjm_count: int = 4):
+    """One slot per cycle steered to the path bend (the paper's reference execution)."""
+    from .schedule import Cycle  # noqa: PLC0415
+    order = _strategy_order(strategy, fjm_count)
+    return [Cycle(segments=1, bend=abs(float(k)), direction=0.0 if k >= 0 else math.pi,
+                  fjm_order=order) for k in np.asarray(kappa, float)]
+
+
+def run_cycles(sim: TwinSim, cycles, mode: str, progress=None) -> None:
+    """Drive ``sim`` through FTL ``cycles`` (paper Fig. 1 A2; docs/mechanics.md "The cycle").
+
+    FJM mode per cycle: release the first FJM (it rides along); advance the base while
+    the jammed FJMs stay in the world as rails; steer the new head; jam the first FJM;
+    slacken the tendons; for each other FJM: release, extend to the head, jam.
+    Tendon-only mode: the FJMs are absent; advance, then steer and hold the new head.
+    """
+    fjm = mode == "fjm"
+    for i, f in enumerate(sim.fjms):
+        f.ext = 0.0
+        f.inserted = fjm
+        if fjm:
+            sim.kind = "start"
+            sim.jam(i)
+    sim.update_springs()
+    sim.kind = "start"
+    sim.settle()
+    for ci, cyc in enumerate(cycles):
+        sim.cycle = ci
+        k = int(cyc.segments)
+        if sim.inserted + k > sim.N:
+            raise BadInputError(
+                f"cycle {ci + 1} advances the body to {sim.inserted + k} slots, more than its "
+                f"{sim.N} segments; fix the plan's cycles.")
+        target = float(cyc.bend) * math.cos(float(cyc.direction))
+        if not fjm:
+            sim.advance(k, rails=())
+            sim.steer(target, k)
+        else:
+            order = [int(i) - 1 for i in cyc.fjm_order]
+            if sorted(order) != list(range(len(sim.fjms))):
+                raise BadInputError(f"cycle {ci + 1}: fjm_order {tuple(cyc.fjm_order)} must be "
+                                    f"a permutation of 1..{len(sim.fjms)} in FJM mode.")
+            first = order[0]
+            sim.release(first)                                              # step 1
+            sim.advance(k, rails=[i for i in range(len(sim.fjms))
+                                  if i != first and sim.fjms[i].jammed])   # step 2
+            sim.steer(target, k)                                            # step 3
+            sim.jam(first)                                                  # step 4
+            sim.slack()
+            for i in order[1:]:                                             # steps 5-8
+                sim.release(i)
+                sim.extend(i, 0.0)
+                sim.jam(i)
+        if progress:
+            progress(f"twin cycle {ci + 1}/{len(cycles)} (t = {sim.d.time:.2f} s)")
+
+
+def filter_records(records, window: float) -> np.ndarray:
+    """(T, n_rings, N) ring forces of ``records`` after a centred moving average of
+    ``window`` s (samples are equally spaced in simulated time)."""
+    F = np.array([r.ring_force for r in records])
+    if len(records) < 3 or window <= 0:
+        return F
+    dt = float(np.median(np.diff([r.time for r in records])))
+    k = max(1, int(round(window / max(dt, 1e-12))))
+    if k <= 1:
+        return F
+    kern = np.ones(k) / k
+    flat = F.reshape(len(F), -1)
+    pad = np.pad(flat, ((k // 2, k - 1 - k // 2), (0, 0)), mode="edge")
+    out = np.empty_like(flat)
+    for c in range(flat.shape[1]):
+        out[:, c] = np.convolve(pad[:, c], kern, mode="valid")
+    return out.reshape(F.shape)
+
+
+@dataclass
+class TwinResult:
+    """Outcome of a MuJoCo replay.
+
+    status : "ok" | "unstable" (a MuJoCo warning fired: no forces) | "stalled" (the base
+        could not complete an advance).
+    mode, strategy : as replayed (strategy None in tendon-only mode).
+    forces : {checkpoint: {"phase1": N | 0.0 | None, ...}} (DESIGN.md / Table II shape,
+        from the filtered ring forces, aggregated by :func:`planner.metrics.force_table`).
+    metrics : {"tip_error_m", "shape_deviation_pct", "peak_wall_force_n",
+        "mean_wall_force_n", "peak_ring_force_n"}.
+    records : list of :class:`TwinRecord` (ring forces filtered).
+    timings : wall-clock s {"build", "replay"}; diagnostics : dict.
+    """
+
+    status: str
+    mode: str
+    strategy: str | None
+    forces: dict
+    metrics: dict
+    records: list
+    timings: dict
+    diagnostics: dict
+
+    def forces_mn(self) -> dict:
+        from .metrics import table_to_mn  # noqa: PLC0415
+        return table_to_mn(self.forces)
+
+    def to_json(self) -> dict:
+        """The ``jsnake simulate --json`` shape (as the quasi-static Prediction, plus
+        ``engine`` and timings)."""
+        mets = {k: (None if isinstance(v, float) and not math.isfinite(v) else v)
+                for k, v in self.metrics.items()}
+        return {"engine": "mujoco", "status": self.status, "mode": self.mode,
+                "strategy": self.strategy, "forces_mN": self.forces_mn(), "metrics": mets,
+                "timings_s": {k: round(v, 3) for k, v in self.timings.items()},
+                "diagnostics": _jsonable(self.diagnostics)}
+
+
+def _jsonable(x):
+    if isinstance(x, dict):
+        return {str(k): _jsonable(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [_jsonable(v) for v in x]
+    if isinstance(x, np.ndarray):
+        return _jsonable(x.tolist())
+    if isinstance(x, (np.floating, np.integer, np.bool_)):
+        return x.item()
+    return x
+
+
+def make_sim(problem, params: TwinParams | None = None, settings: TwinSettings | None = None,
+             segment_count: int | None = None) -> TwinSim:
+    """A fresh :class:`TwinSim` for ``problem`` (body fully retracted behind the entry)."""
+    return TwinSim(problem, params or params_from_mechanics(), settings or TwinSettings(),
+                   segment_count=segment_count)
+
+
+def simulate(problem, bends=None, directions=None, cycles=None, mode: str = "fjm",
+             strategy: str | None = "ES1", params=None, *, settings: TwinSettings | None = None,
+             wall_friction: float = 0.0, progress=None) -> TwinResult:
+    """Replay an FTL execution in MuJoCo and measure the ring forces.
+
+    Same call shape as :func:`planner.mechanics.simulate`.
+
+    Parameters
+    ----------
+    problem : 2D :class:`~planner.problem.Problem`.
+    bends, directions : (n,) rad per path joint (default: ``problem.reference_bends()``).
+    cycles : list of :class:`planner.schedule.Cycle` (default: one slot per cycle with
+        the ``strategy``'s FJM order).
+    mode : "fjm" (FJM-assisted) or "tdcr" (tendon-only).
+    params : :class:`TwinParams` or a MechanicsParams (default: the calibrated file).
+    settings : :class:`TwinSettings`; wall_friction : used when ``params`` is not a
+        TwinParams.
+
+    Returns a :class:`TwinResult`; status "unstable" (with the MuJoCo warning in
+    ``diagnostics``) if the physics went wrong -- never silently wrong numbers.
+    """
+    if mode not in ("fjm", "tdcr"):
+        raise BadInputError(f"mode must be 'fjm' or 'tdcr', not {mode!r}.")
+    st = settings or TwinSettings()
+    if not isinstance(params, TwinParams):
+        params = params_from_mechanics(params, wall_friction=wall_friction)
+    if bends is None:
+        kappa = np.asarray(problem.reference_bends(), float)
+        if kappa.ndim != 1:
+            raise BadInputError(f"{problem.file or problem.name}: the twin needs planar "
+                                "(signed) bends; this problem's reference bends are 3D.")
+    else:
+        kappa = signed_bends(bends, directions)
+    spec = problem.robot
+    if cycles is None:
+        cycles = default_cycles(kappa, strategy or "ES1", spec.fjm_count)
+    total = sum(int(c.segments) for c in cycles)
+    if total > spec.segment_count or any(int(c.segments) < 1 for c in cycles):
+        raise BadInputError(
+            f"the cycles advance {total} segments in all; the robot has "
+            f"{spec.segment_count} and every cycle must advance at least 1.")
+    if mode == "fjm" and strategy is None:
+        strategy = f"ES{cycles[0].fjm_order[0]}"
+    t0 = time.perf_counter()
+    sim = make_sim(problem, params, st)
+    t1 = time.perf_counter()
+    diag = {"params": params.source, "timestep_s": st.timestep, "wall_boxes":
+            sim.layout.wall_count, "wall_friction": params.wall_friction}
+    status = "ok"
+    try:
+        run_cycles(sim, cycles, mode, progress)
+    except TwinInstabilityError as exc:
+        status = "unstable"
+        diag["error"] = exc.message
+        diag.update(exc.diagnostics)
+    t2 = time.perf_counter()
+    sim.finish_records()
+    recs = sim.records
+    filt = filter_records(recs, st.filter_window)
+    for r, f in zip(recs, filt, strict=True):
+        r.ring_force = f
+    from .metrics import force_table  # noqa: PLC0415
+    names = [cp.name for cp in problem.checkpoints]
+    table = force_table(names, [r for r in recs if r.duration > 0],
+                        float(params.mech.nt_threshold), n_phases=max(3, len(names))) \
+        if status != "unstable" else {}
+    mets = _metrics(problem, sim, recs, kappa, total)
+    if sim.stalls and status == "ok":
+        status = "stalled"
+        diag["error"] = ("the base could not complete an advance (the body jammed in the "
+                         f"channel): cycle, shortfall m = {sim.stalls}")
+    diag.update({"max_penetration_mm": round(1000 * sim.max_penetration, 4),
+                 "max_tension_n": round(sim.max_tension, 4),
+                 "tendon_saturated": sim.max_tension >= st.tendon_max - 1e-9})
+    diag.update({"sim_time_s": float(sim.d.time), "steps": sim._steps,
+                 "samples": len(recs),
+                 "final_bends_deg": [round(float(x), 3) for x in
+                                     np.degrees(sim.joint_angles()[:total][::-1])]})
+    return TwinResult(status=status, mode=mode, strategy=strategy if mode == "fjm" else None,
+                      forces=table, metrics=mets, records=recs,
+                      timings={"build": t1 - t0, "replay": t2 - t1}, diagnostics=diag)
+
+
+def _metrics(problem, sim: TwinSim, recs, kappa, total) -> dict:
+    """Final tip error and shape deviation against the planned chain, wall-force stats."""
+    from . import metrics as _m  # noqa: PLC0415
+    from .kinematics import planar_forward_kinematics  # noqa: PLC0415
+    spec = problem.robot
+    e = problem.entry
+    d = np.asarray(e.direction, float)
+    fk = planar_forward_kinematics(spec, np.asarray(kappa[:total], float),
+                                   entry_xy=np.asarray(e.position, float)[:2],
+                                   entry_heading=math.atan2(d[1], d[0]))
+    planned = fk.points[:, :2]
+    if not recs:
+        return {}
+    last = recs[-1]
+    body = np.vstack([last.prox[:total][::-1, :2], last.dist[:1, :2]])
+    w = np.array([max(r.duration, 0.0) for r in recs])
+    wf = np.array([r.wall_force for r in recs])
+    return {
+        "tip_error_m": _m.tip_error(body[-1], planned[-1]),
+        "shape_deviation_pct": _m.shape_deviation_pct(body, planned, spec.length),
+        "peak_wall_force_n": float(wf.max()),
+        "mean_wall_force_n": float(np.average(wf, weights=w)) if w.sum() > 0 else 0.0,
+        "peak_ring_force_n": float(max(r.ring_force.max() for r in recs)),
+    }

@@ -1,0 +1,196 @@
+"""The bend NLP: its results are checked independently of the solver (kinematics FK,
+geometry clearance, limits, equal bends per cycle, tip at the goal) on every shipped
+problem; failures are reported, never hidden; the CasADi chain equals the numpy FK."""
+
+from __future__ import annotations
+
+import dataclasses
+import glob
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from planner import geometry
+from planner import kinematics as kin
+from planner import optimize as O
+from planner.errors import BadInputError, SolveFailedError
+from planner.problem import Goal, load_problem
+
+ROOT = Path(__file__).resolve().parents[1]
+PROBLEMS = sorted(glob.glob(str(ROOT / "problems" / "*.toml")))
+DEG = math.pi / 180
+_CACHE: dict = {}
+
+
+def problem(name):
+    key = ("p", name)
+    if key not in _CACHE:
+        _CACHE[key] = load_problem(ROOT / "problems" / f"{name}.toml")
+    return _CACHE[key]
+
+
+def optimised(name):
+    key = ("r", name)
+    if key not in _CACHE:
+        _CACHE[key] = O.optimize(problem(name), simulate=False)
+    return _CACHE[key]
+
+
+def independent_check(prob, res):
+    """Recompute everything from the result's bends with kinematics + geometry."""
+    spec = prob.robot
+    th, g = np.asarray(res.bends), np.asarray(res.directions)
+    n = th.size
+    if prob.dim == 2:
+        signed = np.where(np.abs(np.cos(g) + 1) < 1e-9, -th, th)
+        d = prob.entry.direction
+        fk = kin.planar_forward_kinematics(spec, signed, entry_xy=prob.entry.position[:2],
+                                           entry_heading=math.atan2(d[1], d[0]))
+    else:
+        fk = kin.forward_kinematics(spec, th, g, entry_position=prob.entry.position,
+                                    entry_rotation=prob.entry.rotation)
+    clr = geometry.segment_clearance(prob, fk.poles[:, 0], fk.poles[:, 1], spec.radius)
+    assert np.min(clr) >= prob.margin - 1e-6, f"clearance {np.min(clr) * 1e3:.3f} mm"
+    assert np.max(th) <= prob.bend_limit + 1e-9
+    assert np.linalg.norm(fk.tip - prob.goal.position) <= prob.goal.tolerance + 1e-9
+    assert sum(c.segments for c in res.cycles) == n
+    j = 0
+    for c in res.cycles:
+        want = kin.to_bend_vector(c.bend, c.direction)
+        got = kin.to_bend_vector(th[j:j + c.segments], g[j:j + c.segments])
+        assert np.allclose(got, want, atol=1e-9), "cycle joints must share one bend"
+        assert c.bend <= prob.bend_limit + 1e-9
+        j += c.segments
+    assert np.allclose(res.points, fk.points, atol=1e-9)
+    return fk, clr
+
+
+@pytest.mark.parametrize("path", PROBLEMS, ids=lambda p: Path(p).stem)
+def test_optimised_plan_respects_every_constraint(path):
+    name = Path(path).stem
+    res = optimised(name)
+    assert res.status == "optimal"
+    assert res.solver["status"] in ("Solve_Succeeded", "Solved_To_Acceptable_Level")
+    independent_check(problem(name), res)
+    if res.mode == "fjm":
+        assert all(sorted(c.fjm_order) == [1, 2, 3, 4] for c in res.cycles)
+
+
+def test_search_warm_start_gives_a_valid_plan():
+    """Real OMPL search (seed 0) as the warm start, then the NLP."""
+    from planner.search import find_path
+    prob = problem("c_gentle")
+    sr = find_path(prob, seed=0, time_limit=10.0)
+    assert sr.status == "exact"
+    res = O.optimize(prob, sr, simulate=False)
+    independent_check(prob, res)
+
+
+def test_gentle_mode_keeps_10_degrees():
+    res = optimised("c_gentle")
+    assert np.max(res.bends) <= 10 * DEG + 1e-9
+
+
+def test_failed_solve_reports_status_and_last_iterate():
+    prob = problem("c_gentle")
+    far = dataclasses.replace(prob, goal=Goal(position=prob.goal.position + [0.08, 0.0, 0.0],
+                                              tolerance=0.001))
+    with pytest.raises(SolveFailedError) as e:
+        O.optimize(far, simulate=False, force_model=O.ClearanceForceModel(),
+                   partitions="single")
+    d = e.value.diagnostics
+    assert d["status"] not in ("Solve_Succeeded", "Solved_To_Acceptable_Level")
+    assert len(d["last_iterate_bends_deg"]) == len(prob.reference_bends())
+    assert d["violations"], "a failed solve names the violated constraints"
+    res = O.optimize(far, simulate=False, force_model=O.ClearanceForceModel(),
+                     partitions="single", raise_on_failure=False)
+    assert res.status == "failed" and res.cycles == []
+
+
+def test_solvers_chosen_by_name_agree():
+    prob = problem("c_gentle")
+    ref = prob.reference_bends()
+    out = {}
+    for solver in ("ipopt", "feasiblesqpmethod"):
+        nlp = O.ChainNLP(prob, len(ref), solver=solver, force_model=O.ClearanceForceModel())
+        rec = nlp.solve((1,) * len(ref), "ES1", ref)
+        assert rec.success, (solver, rec.status)
+        out[solver] = (nlp.bends_of(rec.x), rec.objective)
+    assert np.allclose(out["ipopt"][0], out["feasiblesqpmethod"][0], atol=1e-4)
+    assert out["ipopt"][1] == pytest.approx(out["feasiblesqpmethod"][1], rel=1e-5)
+
+
+def test_unknown_solver_is_bad_input():
+    with pytest.raises(BadInputError, match="solver"):
+        O.ChainNLP(problem("c_gentle"), 12, solver="nosuchsolver",
+                   force_model=O.ClearanceForceModel())
+
+
+# --------------------------------------------------------------------------- the chain
+@pytest.fixture(scope="module")
+def nlp2d():
+    prob = problem("s_sharp")
+    return prob, O.ChainNLP(prob, 12, force_model=O.ClearanceForceModel())
+
+
+@settings(max_examples=30, deadline=None)
+@given(st.lists(st.floats(-15 * DEG, 15 * DEG), min_size=12, max_size=12))
+def test_casadi_chain_equals_planar_fk(nlp2d, kappa):
+    prob, nlp = nlp2d
+    samples = nlp.samples_of(nlp.initial_x(np.array(kappa)))
+    d = prob.entry.direction
+    fk = kin.planar_forward_kinematics(prob.robot, np.array(kappa),
+                                       entry_xy=prob.entry.position[:2],
+                                       entry_heading=math.atan2(d[1], d[0]))
+    prox, dist = fk.poles[:, 0], fk.poles[:, 1]
+    want = np.concatenate([prox + t * (dist - prox) for t in O.SAMPLE_T], axis=1)
+    assert np.allclose(samples.reshape(12, len(O.SAMPLE_T), 3), want.reshape(12, -1, 3),
+                       atol=1e-12)
+
+
+@settings(max_examples=30, deadline=None)
+@given(st.lists(st.tuples(st.floats(0, 15 * DEG), st.floats(0, 2 * math.pi)),
+                min_size=6, max_size=6))
+def test_casadi_chain_equals_3d_fk(nlp3d, bends):
+    prob, nlp = nlp3d
+    th = np.array([b[0] for b in bends])
+    g = np.array([b[1] for b in bends])
+    samples = nlp.samples_of(nlp.initial_x(kin.to_bend_vector(th, g)))
+    fk = kin.forward_kinematics(prob.robot, th, g, entry_position=prob.entry.position,
+                                entry_rotation=prob.entry.rotation)
+    prox, dist = fk.poles[:, 0], fk.poles[:, 1]
+    want = np.stack([prox + t * (dist - prox) for t in O.SAMPLE_T], axis=1)
+    assert np.allclose(samples.reshape(6, len(O.SAMPLE_T), 3), want, atol=1e-12)
+
+
+@pytest.fixture(scope="module")
+def nlp3d():
+    prob = problem("borescope_3d")
+    return prob, O.ChainNLP(prob, 6, force_model=O.ClearanceForceModel())
+
+
+# --------------------------------------------------------------------------- partitions
+def test_all_partitions_counts_compositions():
+    assert len(O.all_partitions(6, 6)) == 2 ** 5
+    assert len(O.all_partitions(6, 2)) == 13      # Fibonacci F(7)
+    assert all(sum(p) == 7 and max(p) <= 3 for p in O.all_partitions(7, 3))
+
+
+def test_dp_partition_recovers_equal_bend_blocks():
+    b = np.array([0, 0, 10, 10, 10, 10, -10, -10, 0], float) * DEG
+    assert O.dp_partition(b, 4, 1e-6) == (2, 4, 2, 1)
+    # cycles capped at 3 slots: the 4-block splits
+    assert max(O.dp_partition(b, 3, 1e-6)) <= 3
+    # a high price per cycle merges blocks even when the bends differ
+    assert len(O.dp_partition(b, 9, 10.0)) == 1
+
+
+def test_strategy_order_is_cyclic():
+    assert O.strategy_order("ES1") == (1, 2, 3, 4)
+    assert O.strategy_order("es3") == (3, 4, 1, 2)
+    with pytest.raises(BadInputError):
+        O.strategy_order("ES5")

@@ -1,0 +1,436 @@
+"""Problem files: loading, validation messages, schema, and the shipped problems' geometry."""
+
+from __future__ import annotations
+
+import copy
+import hashlib
+import json
+import math
+import re
+import tomllib
+from pathlib import Path
+
+import jsonschema
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from planner import geometry, kinematics
+from planner.errors import BadInputError, ProblemFileError
+from planner.problem import FORMAT, load_problem, problem_from_dict
+
+ROOT = Path(__file__).resolve().parents[1]
+PROBLEMS = sorted((ROOT / "problems").glob("*.toml"))
+#: malformed files the loader rejects, marked "# expect: <message fragment>" (the
+#: "# expect (jsnake plan ..." files are engineer S's valid-but-infeasible problems)
+BAD = [p for p in sorted((ROOT / "problems" / "bad").glob("*.toml"))
+       if re.search(r"^# expect: ", p.read_text(), re.M)]
+SCHEMA = json.loads((ROOT / "planner" / "schema" / "problem.schema.json").read_text())
+PAPER = ["c_gentle", "c_sharp", "s_gentle", "s_sharp"]
+
+
+def _header(path: Path, key: str) -> list[str]:
+    return [m.group(1) for m in re.finditer(rf"^# {key}: (.*)$", path.read_text(), re.M)]
+
+
+def _base2d(**over):
+    d = {"format": FORMAT, "name": "t", "dim": 2, "bend_mode": "gentle",
+         "entry": {"position_mm": [0.0, 0.0], "direction": [0.0, 1.0]},
+         "channel": [{"inner_diameter_mm": 20.0,
+                      "pieces": [{"kind": "straight", "length_mm": 30.0}]}],
+         "goal": {"at_end": True, "tolerance_mm": 2.0}}
+    d.update(over)
+    return d
+
+
+# ----------------------------------------------------------------------------- shipped files
+def test_shipped_problems_exist():
+    names = {p.stem for p in PROBLEMS}
+    assert set(PAPER) | {"spiral_sharp", "gastric_3d", "borescope_3d"} <= names
+
+
+@pytest.mark.parametrize("path", PROBLEMS, ids=lambda p: p.stem)
+def test_shipped_problem_loads_and_is_consistent(path):
+    p = load_problem(path)
+    assert p.sha256 == hashlib.sha256(path.read_bytes()).hexdigest()
+    assert p.name == path.stem
+    s, pts, tan = p.centreline(ds=0.001)
+    assert s[0] == 0.0 and s[-1] == pytest.approx(p.route_length)
+    np.testing.assert_allclose(np.linalg.norm(tan, axis=1), 1.0, atol=1e-9)
+    # arc length of the resampled polyline matches s (chords of a smooth route)
+    seg = np.linalg.norm(np.diff(pts, axis=0), axis=1)
+    assert seg.sum() == pytest.approx(p.route_length, rel=5e-4)   # polyline corners cut
+    np.testing.assert_allclose(pts[0], p.entry.position, atol=1e-12)
+    np.testing.assert_allclose(pts[-1], p.goal.position, atol=1e-9)
+    assert abs(p.entry.direction @ p.entry.reference) < 1e-12
+    if p.dim == 2:
+        assert np.all(pts[:, 2] == 0.0)
+    # the whole route is inside free space
+    assert geometry.signed_distance(p, pts).min() > 0.0
+
+
+@pytest.mark.parametrize("path", PROBLEMS, ids=lambda p: p.stem)
+def test_shipped_problem_validates_against_schema(path):
+    jsonschema.validate(tomllib.loads(path.read_text()), SCHEMA,
+                        cls=jsonschema.Draft202012Validator)
+
+
+def test_schema_is_valid_draft_2020_12_and_shipped_as_package_data():
+    from planner.problem import schema
+
+    jsonschema.Draft202012Validator.check_schema(SCHEMA)
+    assert schema() == SCHEMA
+
+
+def test_schema_knows_the_same_keys_as_the_loader():
+    from planner import problem as P
+
+    props = SCHEMA["properties"]
+    assert set(props) == set(P._TOP_KEYS)
+    assert set(props["entry"]["properties"]) == set(P._ENTRY_KEYS)
+    assert set(props["goal"]["properties"]) == set(P._GOAL_KEYS)
+    assert set(props["checkpoint"]["items"]["properties"]) == set(P._CHECKPOINT_KEYS)
+    ch = props["channel"]["items"]
+    assert set(ch["properties"]) == set(P._CHANNEL_KEYS)
+    piece = ch["properties"]["pieces"]["items"]
+    assert set(piece["properties"]) == set().union(*P._PIECE_KEYS.values())
+    assert set(props["obstacle"]["items"]["properties"]) == set().union(*P._SOLID_KEYS.values())
+
+
+@pytest.mark.parametrize("path", PAPER, ids=str)
+def test_paper_channel_follows_the_designed_chain(path):
+    """The designed bends keep the body inside the tube: the header promises >= 2.0 mm."""
+    p = load_problem(ROOT / "problems" / f"{path}.toml")
+    assert p.paper["scenario"].replace("-", "_").lower() == path
+    bends = p.reference_bends()
+    assert bends.shape == (12,)
+    theta = p.bend_limit
+    assert np.max(np.abs(bends)) == pytest.approx(theta)
+    fk = kinematics.planar_forward_kinematics(p.robot, bends, entry_xy=p.entry.position[:2],
+                                              entry_heading=math.pi / 2)
+    clear = geometry.segment_clearance(p, fk.poles[:, 0], fk.poles[:, 1], p.robot.radius)
+    assert clear.min() >= 0.0020
+    assert clear.min() <= 0.0025 + 1e-9
+    assert np.linalg.norm(fk.tip - p.goal.position) < 5e-5          # at most 0.03 mm off
+    # arc radius = chord / (2 tan(theta/2)), chord = segment + rolling-cap gap (header)
+    chord = p.robot.segment_length + kinematics.joint_gap(p.robot, theta)
+    arcs = [q for q in p.primitives if q.kind == "arc"]
+    for a in arcs:
+        assert a.R == pytest.approx(chord / (2 * math.tan(theta / 2)), abs=1e-6)
+    assert sum(a.phi for a in arcs) == pytest.approx(8 * theta)
+    # checkpoints: bottom/middle/top, one segment from the ends and at the middle
+    names = [c.name for c in p.checkpoints]
+    assert names == ["bottom", "middle", "top"]
+    s = [c.s for c in p.checkpoints]
+    assert s[0] == pytest.approx(0.015)
+    assert s[1] == pytest.approx(p.route_length / 2, abs=1e-5)
+    assert s[2] == pytest.approx(p.route_length - 0.015, abs=1e-5)
+    for c in p.checkpoints:
+        assert c.inner_radius == pytest.approx(0.010)
+        assert c.axis @ p.point_at(c.s)[1][0] == pytest.approx(1.0)
+    # flush rings do not narrow the tube
+    assert geometry.prepare(p).rings == ()
+
+
+def test_spiral_bends_increase_to_the_maximum():
+    p = load_problem(ROOT / "problems" / "spiral_sharp.toml")
+    b = np.degrees(p.reference_bends())
+    assert np.all(np.diff(b[1:]) > 0) and b[-1] == pytest.approx(15.0)
+    fk = kinematics.planar_forward_kinematics(p.robot, p.reference_bends(),
+                                              entry_heading=math.pi / 2)
+    clear = geometry.segment_clearance(p, fk.poles[:, 0], fk.poles[:, 1], p.robot.radius)
+    assert clear.min() > 0.0023
+    assert np.linalg.norm(fk.tip - p.goal.position) < 1e-6
+
+
+@pytest.mark.parametrize("name", ["gastric_3d", "borescope_3d"])
+def test_application_problems_are_followable(name):
+    """The route discretised into segments is a feasible naive plan (solvability evidence)."""
+    p = load_problem(ROOT / "problems" / f"{name}.toml")
+    assert p.dim == 3 and p.robot.segment_count > 12
+    b = p.reference_bends()
+    assert b.shape == (p.robot.segment_count, 2)
+    theta = np.linalg.norm(b, axis=1)
+    assert theta.max() < p.bend_limit
+    fk = kinematics.forward_kinematics(p.robot, theta, np.arctan2(b[:, 1], b[:, 0]),
+                                       entry_position=p.entry.position,
+                                       entry_rotation=p.entry.rotation)
+    clear = geometry.segment_clearance(p, fk.poles[:, 0], fk.poles[:, 1], p.robot.radius)
+    assert clear.min() > p.margin
+    assert np.linalg.norm(fk.tip - p.goal.position) < p.goal.tolerance
+    assert p.goal.approach is not None
+
+
+def test_docs_example_loads():
+    text = (ROOT / "docs" / "problem-format.md").read_text()
+    block = re.search(r"```toml\n(.*?)```", text, re.S).group(1)
+    p = problem_from_dict(tomllib.loads(block), file="docs example")
+    assert p.dim == 3 and len(p.chambers) == 1 and len(p.obstacles) == 1
+    assert {q.kind for q in p.channels[0].pieces} == {"straight", "polyline", "arc", "helix"}
+    jsonschema.validate(tomllib.loads(block), SCHEMA, cls=jsonschema.Draft202012Validator)
+
+
+# ----------------------------------------------------------------------------- bad files
+@pytest.mark.parametrize("path", BAD, ids=lambda p: p.stem)
+def test_bad_problem_rejected_with_clear_message(path):
+    expected = _header(path, "expect") + _header(path, "expect2")
+    assert expected, f"{path.name} lacks an '# expect:' header"
+    with pytest.raises(ProblemFileError) as ei:
+        load_problem(path)
+    msg = ei.value.message
+    assert str(path) in msg
+    for frag in expected:
+        assert frag in msg
+    assert "\n" not in msg and "Traceback" not in msg
+    assert isinstance(ei.value, BadInputError) and ei.value.exit_code == 2
+
+
+@pytest.mark.parametrize("path", [p for p in BAD if _header(p, "schema") == ["fail"]],
+                         ids=lambda p: p.stem)
+def test_bad_problem_fails_schema_where_expressible(path):
+    data = tomllib.loads(path.read_text())
+    errors = list(jsonschema.Draft202012Validator(SCHEMA).iter_errors(data))
+    assert errors
+
+
+@pytest.mark.parametrize("path", [p for p in BAD if _header(p, "schema") == ["pass"]],
+                         ids=lambda p: p.stem)
+def test_bad_problem_beyond_the_schema_passes_it(path):
+    """These need the loader (geometry, robot fit): documents the schema's limits."""
+    jsonschema.validate(tomllib.loads(path.read_text()), SCHEMA,
+                        cls=jsonschema.Draft202012Validator)
+
+
+def test_missing_file_message(tmp_path):
+    with pytest.raises(ProblemFileError, match="no such problem file"):
+        load_problem(tmp_path / "nope.toml")
+
+
+def test_directory_is_not_a_problem(tmp_path):
+    with pytest.raises(ProblemFileError, match="is a directory"):
+        load_problem(tmp_path)
+
+
+@pytest.mark.parametrize("mutate, field, fragment", [
+    (lambda d: d["channel"][0]["pieces"][0].update(length_mm=-5.0),
+     "channel[0].pieces[0].length_mm", "expected a positive number"),
+    (lambda d: d.update(margin_mm="1"), "margin_mm", "(string)"),
+    (lambda d: d["entry"].update(direction=[0.0, 0.0]), "entry.direction", "non-zero"),
+    (lambda d: d["goal"].pop("tolerance_mm"), "goal.tolerance_mm", "missing field"),
+    (lambda d: d["goal"].update(at_end=False), "goal.position_mm", "missing field"),
+    (lambda d: d.update(channel=[]), "channel", "at least 1"),
+    (lambda d: d["channel"][0].update(pieces=[]), "channel[0].pieces", "non-empty"),
+    (lambda d: d.update(bend_mode="medium"), "bend_mode", 'one of "gentle", "sharp"'),
+    (lambda d: d["channel"][0]["pieces"][0].update(end_inner_diameter_mm=12.0),
+     "channel[0].pieces[0].end_inner_diameter_mm", "robot diameter"),
+    (lambda d: d.update(robot={"diameter_mm": 25.0}), "channel[0].inner_diameter_mm",
+     "robot diameter 25 mm"),
+    (lambda d: d["channel"][0]["pieces"].append({"kind": "arc", "radius_mm": 5.0,
+                                                 "angle_deg": 20.0, "turn": "left"}),
+     "channel[0].pieces[1].radius_mm", "inner radius"),
+    (lambda d: d.update(checkpoint=[{"name": "a", "s_mm": 1.0, "inner_diameter_mm": 20.0},
+                                    {"name": "a", "s_mm": 2.0, "inner_diameter_mm": 20.0}]),
+     "checkpoint[1].name", "not used by another"),
+    (lambda d: d.update(checkpoint=[{"name": "a", "inner_diameter_mm": 20.0}]),
+     "checkpoint[0]", "exactly one of s_mm"),
+    (lambda d: d.update(chamber=[{"shape": "capsule"}]), "chamber[0].shape", "one of"),
+    (lambda d: d.update(obstacle=[{"shape": "sphere", "center_mm": [0.0, 10.0],
+                                   "radius_mm": 3.0, "colour": "red"}]),
+     "obstacle[0].colour", "unknown field"),
+    (lambda d: d.update(reference={"signed_bends_deg": [20.0] * 12}),
+     "reference.signed_bends_deg", "within +-15"),
+    (lambda d: d["entry"].update(reference=[1.0, 0.0]), "entry.reference", "left normal"),
+    (lambda d: d.update(paper={"scenario": 3}), "paper.scenario", "a string"),
+    (lambda d: d.update(gravity=[0.0, 0.0, -9.81]), "gravity", "out-of-plane gravity"),
+    (lambda d: d["channel"][0]["pieces"].append(
+        {"kind": "polyline", "points_mm": [[0, 40], [0, 50], [0, 50]]}),
+     "channel[0].pieces[1].points_mm[2]", "a repeat of the previous point"),
+    (lambda d: d["channel"][0]["pieces"].append({"kind": "polyline", "points_mm": [[0, 30]]}),
+     "channel[0].pieces[1].points_mm", "a single point at the current end"),
+])
+def test_dict_validation_messages(mutate, field, fragment):
+    d = _base2d()
+    mutate(d)
+    with pytest.raises(ProblemFileError) as ei:
+        problem_from_dict(d, file="x.toml")
+    assert ei.value.field == field
+    assert f"'{field}'" in ei.value.message
+    assert fragment in ei.value.message
+    assert ei.value.message.startswith("x.toml: ")
+
+
+def test_3d_reference_must_be_perpendicular():
+    d = _base2d(dim=3)
+    d["entry"] = {"position_mm": [0, 0, 0], "direction": [0, 0, 1], "reference": [0, 1, 1]}
+    with pytest.raises(ProblemFileError, match="perpendicular to entry.direction"):
+        problem_from_dict(d)
+
+
+@settings(max_examples=60, deadline=None)
+@given(st.text(alphabet="abcdefghijklmnopqrstuvwxyz_", min_size=1, max_size=12))
+def test_any_unknown_top_level_key_is_rejected(key):
+    from planner.problem import _TOP_KEYS
+
+    if key in _TOP_KEYS:
+        return
+    d = _base2d()
+    d[key] = 1
+    with pytest.raises(ProblemFileError) as ei:
+        problem_from_dict(d)
+    assert f"unknown field '{key}'" in ei.value.message
+
+
+# ----------------------------------------------------------------------------- piece geometry
+def test_arc_end_point_closed_form():
+    R, ang = 0.050, math.radians(70)
+    d = _base2d()
+    d["channel"][0]["pieces"] = [{"kind": "arc", "radius_mm": 50.0, "angle_deg": 70.0,
+                                  "turn": "left"}]
+    p = problem_from_dict(d)
+    # heading +y, left turn: centre at (-R, 0)
+    np.testing.assert_allclose(p.goal.position, [-R + R * math.cos(ang), R * math.sin(ang), 0],
+                               atol=1e-12)
+    assert p.route_length == pytest.approx(R * ang)
+    np.testing.assert_allclose(p.route[2][-1], [-math.sin(ang), math.cos(ang), 0], atol=1e-9)
+
+
+def test_3d_arc_direction_convention():
+    """direction_deg 0 turns towards the reference u, 90 towards d x u."""
+    for gdeg, expect in ((0.0, [1.0, 0.0]), (90.0, [0.0, 1.0])):
+        d = _base2d(dim=3)
+        d["entry"] = {"position_mm": [0, 0, 0], "direction": [0, 0, 1], "reference": [1, 0, 0]}
+        d["channel"][0]["pieces"] = [{"kind": "arc", "radius_mm": 40.0, "angle_deg": 90.0,
+                                      "direction_deg": gdeg}]
+        p = problem_from_dict(d)
+        np.testing.assert_allclose(p.goal.position, [0.04 * expect[0], 0.04 * expect[1], 0.04],
+                                   atol=1e-12)
+
+
+def test_helix_closed_form():
+    R, pitch, turns = 0.090, 0.160, 0.75
+    d = _base2d(dim=3)
+    d["entry"] = {"position_mm": [0, 0, 0], "direction": [0, 0, 1], "reference": [1, 0, 0]}
+    d["channel"][0]["pieces"] = [{"kind": "helix", "radius_mm": 90.0, "pitch_mm": 160.0,
+                                  "angle_deg": 360 * turns, "direction_deg": 0.0}]
+    p = problem_from_dict(d)
+    ch = p.channels[0]
+    c = pitch / (2 * math.pi)
+    # all vertices on the cylinder of radius R about the helix axis
+    lam = math.atan2(pitch, 2 * math.pi * R)
+    b = np.cross([1.0, 0, 0], [0, 0, 1.0])                  # right-handed: m x t
+    axis = math.sin(lam) * np.array([0, 0, 1.0]) + math.cos(lam) * b
+    centre = np.array([R, 0, 0])
+    verts = np.array([q.a for q in ch.primitives] + [ch.primitives[-1].b])   # helix samples
+    rel = verts - centre
+    radial = rel - (rel @ axis)[:, None] * axis
+    np.testing.assert_allclose(np.linalg.norm(radial, axis=1), R, atol=1e-12)
+    # advance along the axis = pitch * turns; length = angle * sqrt(R^2 + c^2) (chords: 2 deg)
+    assert (ch.points[-1] - ch.points[0]) @ axis == pytest.approx(pitch * turns, abs=1e-12)
+    n = len(ch.primitives)
+    dphi = 2 * math.pi * turns / n
+    assert dphi <= math.radians(2.0) + 1e-12
+    chords = n * math.hypot(2 * R * math.sin(dphi / 2), c * dphi)
+    assert ch.length == pytest.approx(chords, rel=1e-12)
+    assert ch.length == pytest.approx(2 * math.pi * turns * math.hypot(R, c), rel=1e-4)
+    # starts along the entry direction, up to half a sampling chord's turn (kappa h / 2)
+    kappa = R / (R * R + c * c)
+    h = ch.primitives[0].length
+    assert math.acos(ch.tangents[0][2]) == pytest.approx(kappa * h / 2, rel=1e-3)
+
+
+def test_polyline_fillet_length_closed_form():
+    d = _base2d()
+    d["channel"][0]["pieces"] = [{"kind": "polyline", "points_mm": [[0, 100], [100, 200]],
+                                  "corner_radius_mm": 60.0}]
+    p = problem_from_dict(d)
+    R, phi = 0.060, math.pi / 4
+    T = R * math.tan(phi / 2)
+    exact = 0.100 + math.hypot(0.1, 0.1) - 2 * T + R * phi
+    assert p.route_length == pytest.approx(exact, abs=1e-12)
+    kinds = [q.kind for q in p.primitives]
+    assert kinds == ["segment", "arc", "segment"]
+    np.testing.assert_allclose(p.goal.position, [0.1, 0.2, 0.0], atol=1e-12)
+
+
+def test_taper_interpolates_radius():
+    d = _base2d()
+    d["channel"][0]["pieces"] = [{"kind": "straight", "length_mm": 40.0,
+                                  "end_inner_diameter_mm": 30.0}]
+    p = problem_from_dict(d)
+    ch = p.channels[0]
+    np.testing.assert_allclose(ch.radius, 0.010 + 0.005 * ch.s / 0.040, atol=1e-12)
+
+
+def test_second_channel_start_and_goal_connector():
+    d = _base2d()
+    d["channel"].append({"inner_diameter_mm": 20.0, "start_mm": [0.0, 40.0],
+                         "pieces": [{"kind": "straight", "length_mm": 20.0}]})
+    d["goal"] = {"position_mm": [0.0, 65.0], "tolerance_mm": 1.0}
+    p = problem_from_dict(d)
+    # 30 mm channel, 10 mm connector, 20 mm channel, 5 mm to the goal
+    assert p.route_length == pytest.approx(0.065)
+    assert p.channels[1].s[0] == pytest.approx(0.040)
+
+
+@settings(max_examples=60, deadline=None)
+@given(st.lists(st.tuples(st.sampled_from(["straight", "left", "right"]),
+                          st.floats(5.0, 60.0), st.floats(15.0, 120.0), st.floats(5.0, 90.0)),
+                min_size=1, max_size=6))
+def test_2d_pieces_compose_like_a_turtle(pieces):
+    """Route end pose = composition of planar rigid motions of the pieces (closed form)."""
+    d = _base2d()
+    d["channel"][0]["pieces"] = []
+    x, y, h, length = 0.0, 0.0, math.pi / 2, 0.0
+    for kind, L, R, ang in pieces:
+        if kind == "straight":
+            d["channel"][0]["pieces"].append({"kind": "straight", "length_mm": L})
+            x += L * math.cos(h)
+            y += L * math.sin(h)
+            length += L
+        else:
+            sgn = 1.0 if kind == "left" else -1.0
+            d["channel"][0]["pieces"].append({"kind": "arc", "radius_mm": R, "angle_deg": ang,
+                                              "turn": kind})
+            a = math.radians(ang)
+            cx, cy = x - sgn * R * math.sin(h), y + sgn * R * math.cos(h)
+            h += sgn * a
+            x, y = cx + sgn * R * math.sin(h), cy - sgn * R * math.cos(h)
+            length += R * a
+    d["channel"][0]["inner_diameter_mm"] = 16.0
+    p = problem_from_dict(d)
+    np.testing.assert_allclose(p.goal.position * 1000, [x, y, 0.0], atol=1e-8)
+    assert p.route_length * 1000 == pytest.approx(length, rel=1e-12)
+    np.testing.assert_allclose(p.route[2][-1][:2], [math.cos(h), math.sin(h)], atol=1e-9)
+
+
+def test_reference_bends_discretisation_of_an_arc():
+    """Without [reference], an arc of radius R gives chord bends 2 asin(L / 2R)."""
+    d = _base2d()
+    d["channel"][0]["pieces"] = [{"kind": "arc", "radius_mm": 100.0, "angle_deg": 170.0,
+                                  "turn": "right"}]
+    p = problem_from_dict(d)
+    b = p.reference_bends()
+    expect = 2 * math.asin(0.015 / (2 * 0.100))
+    assert b[0] == pytest.approx(-expect / 2, abs=2e-5)       # entry tangent -> first chord
+    np.testing.assert_allclose(b[1:], -expect, atol=2e-5)
+
+
+def test_problem_is_frozen_and_dict_is_not_mutated():
+    d = _base2d()
+    snapshot = copy.deepcopy(d)
+    p = problem_from_dict(d)
+    assert d == snapshot
+    with pytest.raises(AttributeError):
+        p.name = "other"
+    assert p.bend_limit == pytest.approx(math.radians(10))
+
+
+def test_regression_2d_right_turn_lifted_out_of_plane():
+    """Bug: a 2D right turn (gamma = pi) left sin(pi) = 1.2e-16 in the turn vector's z, so
+    s_gentle's route rose to z = 5.47e-18 m after its right arc.  2D stays exactly z = 0."""
+    p = load_problem(ROOT / "problems" / "s_gentle.toml")
+    assert np.all(p.route[1][:, 2] == 0.0)
+    for q in p.primitives:
+        if q.kind == "arc":
+            assert q.center[2] == 0.0 and q.u[2] == 0.0 and q.v[2] == 0.0

@@ -1,0 +1,248 @@
+"""MuJoCo twin (planner/twin.py): model geometry, statics, numerical hygiene.
+
+Real MuJoCo throughout (no mocks).  Replays are kept short (a few cycles, coarse
+settings) so the file runs in well under a minute.
+"""
+
+from __future__ import annotations
+
+import math
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+pytest.importorskip("mujoco")
+
+from planner import twin  # noqa: E402
+from planner.errors import BadInputError  # noqa: E402
+from planner.kinematics import planar_forward_kinematics  # noqa: E402
+from planner.problem import load_problem, problem_from_dict  # noqa: E402
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+@pytest.fixture(scope="module")
+def c_gentle():
+    return load_problem(ROOT / "problems" / "c_gentle.toml")
+
+
+@pytest.fixture(scope="module")
+def s_sharp():
+    return load_problem(ROOT / "problems" / "s_sharp.toml")
+
+
+def _straight_problem(ring_s_mm=13.5, segments=2):
+    """A 20 mm straight tube along +y with one 3 mm ring, for the statics test."""
+    data = {
+        "format": "jsnake-problem/1", "name": "straight_ring", "dim": 2,
+        "bend_mode": "gentle", "margin_mm": 0.5, "robot": {"segment_count": segments},
+        "entry": {"position_mm": [0.0, 0.0], "direction": [0.0, 1.0]},
+        "channel": [{"name": "tube", "inner_diameter_mm": 20.0,
+                     "pieces": [{"kind": "straight", "length_mm": 60.0}]}],
+        "checkpoint": [{"name": "ring", "s_mm": ring_s_mm, "inner_diameter_mm": 20.0}],
+        "goal": {"at_end": True, "tolerance_mm": 2.0},
+    }
+    return problem_from_dict(data, file="<test straight_ring>")
+
+
+# ---------------------------------------------------------------------------- the extra
+def test_missing_mujoco_is_bad_input_naming_the_extra(monkeypatch, c_gentle):
+    monkeypatch.setitem(sys.modules, "mujoco", None)     # "import mujoco" now fails
+    with pytest.raises(BadInputError, match=r"jammingsnake-planner\[twin\]"):
+        twin.simulate(c_gentle, mode="tdcr")
+    assert twin.available() is False
+
+
+# ---------------------------------------------------------------------------- geometry
+def test_rolling_joints_reproduce_the_kinematics_chain(c_gentle):
+    """With every joint at its designed bend the MuJoCo chain's poles are the
+    rolling-cap forward kinematics of planner.kinematics (an independent
+    implementation): exact rolling, not a hinge at the pole."""
+    import mujoco
+    sim = twin.make_sim(c_gentle)
+    N, L = sim.N, sim.L
+    kappa = np.asarray(c_gentle.reference_bends(), float)
+    assert len(kappa) == N and kappa[0] == 0.0      # joint 0 has no rolling gap in K's FK
+    sim.d.qpos[sim.slide_q] = N * L                  # fully deployed
+    for j in range(N):                               # body joint j sits at path joint N-1-j
+        sim.d.qpos[sim.qa[j]] = sim.d.qpos[sim.qb[j]] = 0.5 * kappa[N - 1 - j]
+    mujoco.mj_forward(sim.m, sim.d)
+    prox, dist = sim.poles()
+    fk = planar_forward_kinematics(c_gentle.robot, kappa, entry_xy=(0.0, 0.0),
+                                   entry_heading=0.5 * math.pi)
+    ours = np.vstack([prox[::-1, :2], dist[:1, :2]])
+    assert np.max(np.abs(ours - fk.points[:, :2])) < 1e-9
+
+
+def test_ring_geoms_replace_the_wall_inside_each_ring(c_gentle):
+    import mujoco
+    sim = twin.make_sim(c_gentle)
+    m = sim.m
+    for ri, cp in enumerate(c_gentle.checkpoints):
+        ids = np.nonzero(sim.geom_ring == ri)[0]
+        assert len(ids) >= 2, cp.name
+        ax = np.asarray(cp.axis, float)
+        for g in ids:
+            rel = m.geom_pos[g] - cp.position
+            assert abs(rel @ ax) <= 0.5 * cp.thickness + 1e-9
+        # no plain wall box has its centre inside the ring's axial span
+        for g in range(m.ngeom):
+            name = mujoco.mj_id2name(m, mujoco.mjtObj.mjOBJ_GEOM, g) or ""
+            if name.startswith("w"):
+                rel = m.geom_pos[g] - cp.position
+                lateral = np.linalg.norm(rel - (rel @ ax) * ax)
+                assert not (abs(rel @ ax) < 0.5 * cp.thickness - 1e-6 and lateral < 0.012)
+
+
+# ---------------------------------------------------------------------------- statics
+def test_ring_force_balances_the_jammed_joint_spring():
+    """Virtual work at a static state: the spring torque K (q_rest - q) of the jammed
+    head joint equals the generalised force of the measured contact forces on the
+    head, with the lever from the rolling-cap geometry (analytic).  Checks the force
+    extraction (sign, magnitude, frame) and the spring set-up (2K per hinge)."""
+    import mujoco
+    prob = _straight_problem()
+    sim = twin.make_sim(prob)
+    for f in sim.fjms:
+        f.inserted = False
+    sim.update_springs()
+    sim.advance(1)                                   # head deployed, straight
+    q_rest = math.radians(25.0)
+    f = sim.fjms[0]
+    f.inserted, f.jammed, f.ext = True, True, 0.0
+    f.rail_v, f.rail_q = np.array([0.0, 1.0, 2.0]), np.array([0.0, q_rest, 0.0])
+    sim.update_springs()
+    sim.settle(0.6)
+    d, m = sim.d, sim.m
+    q = float(sim.joint_angles()[0])
+    kb, kj = sim.mech.k_body, sim.mech.k_jammed
+    r = prob.robot.cap_radius
+    head = int(sim.body_seg[0])
+    parent = d.xmat[int(sim.body_seg[1])].reshape(3, 3)
+    phi0 = math.atan2(parent[1, 0], parent[0, 0])    # heading of the segment behind
+
+    def perp(x):
+        return np.array([-math.sin(x), math.cos(x)])
+
+    P = d.xpos[head][:2]                             # head's proximal pole
+    gen = 0.0
+    ring_force = 0.0
+    buf = np.zeros(6)
+    for i in range(d.ncon):
+        c = d.contact[i]
+        b1, b2 = m.geom_bodyid[c.geom[0]], m.geom_bodyid[c.geom[1]]
+        if head not in (b1, b2):
+            continue
+        mujoco.mj_contactForce(m, d, i, buf)
+        n = np.asarray(c.frame[:3])[:2]              # from geom1 to geom2
+        f_on_head = (buf[0] if b2 == head else -buf[0]) * n
+        # rolling caps: P(q) = C1 + 2r e(phi0 + q/2) - r e(phi0 + q); a head point p:
+        # dp/dq = r perp(phi0 + q/2) - r perp(phi0 + q) + J (p - P)
+        p = np.asarray(c.pos)[:2]
+        dp = r * perp(phi0 + 0.5 * q) - r * perp(phi0 + q) + np.array([-(p - P)[1],
+                                                                       (p - P)[0]])
+        gen += float(f_on_head @ dp)
+        if sim.geom_ring[c.geom[0]] >= 0 or sim.geom_ring[c.geom[1]] >= 0:
+            ring_force += buf[0]
+    assert ring_force > 0.01                         # the head really presses on the ring
+    spring = kj * (q_rest - q) - kb * q             # jammed FJM + the body (rest straight)
+    assert spring > 0.0
+    assert gen == pytest.approx(-spring, rel=0.02)
+
+
+# ---------------------------------------------------------------------------- filtering
+def test_moving_average_filter_is_centred_and_keeps_the_mean():
+    recs = []
+    for k in range(101):
+        F = np.zeros((1, 2))
+        F[0, 0] = 1.0 if k == 50 else 0.0
+        F[0, 1] = 0.3
+        recs.append(twin.TwinRecord(0.001 * k, "x", 1, 1.0, F, None, None, None, None,
+                                    0.0, 0.0, 0.0))
+    out = twin.filter_records(recs, window=0.005)     # 5 samples
+    assert out[:, 0, 0].max() == pytest.approx(0.2)
+    assert list(np.nonzero(out[:, 0, 0] > 1e-12)[0]) == [48, 49, 50, 51, 52]   # centred
+    assert out[:, 0, 0].sum() == pytest.approx(1.0)
+    assert np.allclose(out[:, 0, 1], 0.3)
+
+
+# ---------------------------------------------------------------------------- hygiene
+def test_instability_warning_fails_the_replay(c_gentle):
+    st = twin.TwinSettings(timestep=0.02, sample_every=1)
+    cyc = twin.default_cycles(c_gentle.reference_bends())[:2]
+    res = twin.simulate(c_gentle, mode="fjm", cycles=cyc, settings=st)
+    assert res.status == "unstable"
+    assert res.forces == {}
+    assert any(k.startswith("mjWARN_") for k in res.diagnostics.get("warnings", {}))
+
+
+@pytest.fixture(scope="module")
+def short_replays(c_gentle):
+    """C-Gentle, FJM ES1, first 8 cycles (the tip is past the middle ring) at the
+    default and at half the time step."""
+    cyc = twin.default_cycles(c_gentle.reference_bends())[:8]
+    st = twin.TwinSettings()
+    return (twin.simulate(c_gentle, mode="fjm", cycles=cyc, settings=st),
+            twin.simulate(c_gentle, mode="fjm", cycles=cyc, settings=st.halved()))
+
+
+def test_forces_hold_when_the_time_step_is_halved(short_replays):
+    full, half = short_replays
+    assert full.status == half.status == "ok"
+    assert np.max(np.abs(np.subtract(full.diagnostics["final_bends_deg"],
+                                     half.diagnostics["final_bends_deg"]))) < 0.2
+    a, b = full.forces_mn(), half.forces_mn()
+    touched = 0
+    for cp, row in a.items():
+        for ph, v in row.items():
+            w = b[cp][ph]
+            assert (v is None) == (w is None), (cp, ph)
+            if v is None:
+                continue
+            touched += v > 0
+            assert abs(v - w) <= max(5.0, 0.25 * max(v, w)), (cp, ph, v, w)
+    assert touched >= 1
+    assert full.metrics["peak_ring_force_n"] == pytest.approx(
+        half.metrics["peak_ring_force_n"], rel=0.3, abs=0.005)
+
+
+def test_force_table_has_the_paper_shape(short_replays, c_gentle):
+    res = short_replays[0]
+    js = res.to_json()
+    assert js["mode"] == "fjm" and js["strategy"] == "ES1" and js["engine"] == "mujoco"
+    tab = js["forces_mN"]
+    assert list(tab) == [cp.name for cp in c_gentle.checkpoints]
+    for row in tab.values():
+        assert list(row) == ["phase1", "phase2", "phase3"]
+        assert all(v is None or v >= 0 for v in row.values())
+    # 8 slots deployed: the tip never reached the top ring -> no segment passed it
+    assert all(v is None for v in tab["top"].values())
+    assert tab["middle"]["phase1"] is None          # the tip reaches the middle in phase 2
+    assert tab["bottom"]["phase1"] is not None
+    assert res.diagnostics["max_penetration_mm"] < 0.5
+
+
+def test_head_nose_does_not_catch_on_the_ring_edge_regression(c_gentle):
+    """Bug: a sharp-edged (cylinder) head nose and straight tangent ring boxes let the
+    head catch the middle ring's end face in cycle 6 of C-Gentle: 2.65 mm penetration,
+    109 N on the ring, the base stalled at 6.36 slots.  Rounded nose + ring boxes on
+    the wall chords: the head slides past."""
+    cyc = twin.default_cycles(c_gentle.reference_bends())[:7]
+    res = twin.simulate(c_gentle, mode="fjm", cycles=cyc)
+    assert res.status == "ok"
+    assert res.diagnostics["max_penetration_mm"] < 0.5
+    assert res.metrics["peak_ring_force_n"] < 1.0
+
+
+def test_sharp_steer_reaches_target_despite_vanishing_tendon_arm_regression(s_sharp):
+    """Bug: with spatial tendons and a soft rolling constraint the head stalled at
+    12.25 deg of the 14.25 deg target (15 deg less the 5 % steering error): near
+    q = 2 alpha the tendon's moment arm vanishes and the tension closed the outlet gap
+    through the constraint's softness.  Now the eq. (1) arm is applied as a torque."""
+    cyc = twin.default_cycles(s_sharp.reference_bends())[:3]
+    res = twin.simulate(s_sharp, mode="fjm", cycles=cyc)
+    target = (1 - twin.params_from_mechanics().mech.steer_error) * 15.0
+    steer_ends = [r for r in res.records if r.kind == "steer settle"]
+    assert math.degrees(steer_ends[-1].q[0]) == pytest.approx(target, abs=0.1)

@@ -105,6 +105,7 @@ class _Slot:
     attempts: int = 0
     resend_t: float = 0.0
     acked: bool = False
+    first_t: float = 0.0
 
 
 class Driver:
@@ -117,12 +118,14 @@ class Driver:
     resend_s : first resend timeout, s (doubles per attempt up to ``resend_max_s``).
     link_timeout_s : no valid frame from the board for this long -> link lost.
     heartbeat_s : status/heartbeat interval while streaming (<< the 500 ms watchdog).
+    stall_s : a command the board keeps answering BUSY to (or silently ignores while
+        it answers STATUS) for this long -> HwError (the board is stuck).
     """
 
     def __init__(self, port: str, *, baudrate: int = 1_000_000, window: int = 8,
                  resend_s: float = 0.03, resend_max_s: float = 0.4,
                  link_timeout_s: float = 1.5, heartbeat_s: float = 0.1,
-                 identify_timeout_s: float = 1.0):
+                 identify_timeout_s: float = 1.0, stall_s: float = 10.0):
         self.port = port
         self.baudrate = baudrate
         self.window = window
@@ -131,6 +134,7 @@ class Driver:
         self.link_timeout_s = link_timeout_s
         self.heartbeat_s = heartbeat_s
         self.identify_timeout_s = identify_timeout_s
+        self.stall_s = stall_s
         self._ser = None
         self._fd = -1
         self._outbuf = bytearray()
@@ -550,6 +554,14 @@ class _Execution:
                 self._sensor_seqs.add(d._send(P.SENSORS_REQ, defer=True))
                 last_sensor_req = now
             d._flush()
+            stuck = [sl for sl in self.inflight.values()
+                     if not sl.acked and sl.first_t and now - sl.first_t > d.stall_s]
+            if stuck:
+                raise HwError(
+                    f"the board on {d.port} answers but has not accepted command "
+                    f"{stuck[0].cmd_id} ({stuck[0].cmd.describe()}) for {d.stall_s:g} s "
+                    f"({stuck[0].attempts} attempts): it is stuck; the robot was put in its "
+                    "safe state.  Check the board, then continue with --resume.")
             if now - d._last_rx > d.link_timeout_s:
                 raise LinkLostError(
                     f"the board on {d.port} has been silent for {d.link_timeout_s:g} s: link "
@@ -584,6 +596,8 @@ class _Execution:
         self.d._send(P.COMMAND, slot.frame_body, defer=True)
         slot.attempts += 1
         slot.sent_t = now
+        if not slot.first_t:
+            slot.first_t = now
         slot.resend_t = now + min(self.d.resend_max_s,
                                   self.d.resend_s * (2 ** (slot.attempts - 1)))
 

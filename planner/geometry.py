@@ -4,7 +4,8 @@ Free space = union(tube interiors, chamber interiors) minus obstacles (including
 checkpoint rings, which are material where they are narrower than the tube).
 A tube is the set of points within ``radius(s)`` of its centreline: a union of
 swept discs around straight segments and circular arcs (helices are sampled
-into segments at 2 deg), so its ends are rounded.  Signed distance is > 0 inside
+into segments at 2 deg), so its ends are rounded; a tapered piece is a cone
+(its wall distance is (r(s) - rho) cos(atan(dr/ds))).  Signed distance is > 0 inside
 free space and < 0 inside material, in m; unions take the max, subtraction the
 min of the per-solid signed distances (exact where one solid is nearest, a
 lower bound of the distance near seams inside the free space).
@@ -61,6 +62,9 @@ class GeometryCache:
         self.seg_l2 = np.maximum((self.seg_d ** 2).sum(-1), _EPS)
         self.seg_r0 = np.array([p.r0 for _, p in segs])
         self.seg_dr = np.array([p.r1 - p.r0 for _, p in segs])
+        # a tapered piece is a cone of slope k = dr/ds: the distance to its wall is
+        # (r(s) - rho) cos(atan k), which keeps the signed distance 1-Lipschitz
+        self.seg_cos = 1.0 / np.sqrt(1.0 + self.seg_dr ** 2 / self.seg_l2)
         self.arc_piece = np.array([k for k, _ in arcs], dtype=int)
         self.arc_c = np.array([p.center for _, p in arcs]).reshape(-1, 3)
         self.arc_u = np.array([p.u for _, p in arcs]).reshape(-1, 3)
@@ -70,6 +74,8 @@ class GeometryCache:
         self.arc_phi = np.array([p.phi for _, p in arcs])
         self.arc_r0 = np.array([p.r0 for _, p in arcs])
         self.arc_dr = np.array([p.r1 - p.r0 for _, p in arcs])
+        self.arc_cos = 1.0 / np.sqrt(1.0 + (self.arc_dr / np.maximum(self.arc_R * self.arc_phi,
+                                                                       _EPS)) ** 2)
         self.chambers = tuple(problem.chambers)
         self.obstacles = tuple(problem.obstacles)
         self.meshes = {id(ob): MeshSDF(ob.triangles, ob.name) for ob in self.obstacles
@@ -99,7 +105,7 @@ class GeometryCache:
         t = np.clip((rel * self.seg_d[None]).sum(-1) / self.seg_l2[None], 0.0, 1.0)
         q = rel - t[..., None] * self.seg_d[None]
         dist = np.sqrt((q * q).sum(-1))
-        return self.seg_r0[None] + t * self.seg_dr[None] - dist
+        return (self.seg_r0[None] + t * self.seg_dr[None] - dist) * self.seg_cos[None]
 
     def _arc_sd(self, p):
         rel = p[:, None, :] - self.arc_c[None]
@@ -119,7 +125,7 @@ class GeometryCache:
         use1 = d1 < d0
         dist = np.where(inside, d_in, np.where(use1, d1, d0))
         t = np.where(inside, ang / phi, np.where(use1, 1.0, 0.0))
-        return self.arc_r0[None] + t * self.arc_dr[None] - dist
+        return (self.arc_r0[None] + t * self.arc_dr[None] - dist) * self.arc_cos[None]
 
     # ---- everything -----------------------------------------------------
     def signed_distance(self, points) -> np.ndarray:
@@ -452,7 +458,8 @@ def casadi_tube_distance(problem, p, piece_index: int):
     except exactly on the centreline/torus axis, regularised there by adding
     (1e-9 m)^2 under the square roots.  Where the projection of ``p`` falls inside
     the piece it equals the numpy :func:`signed_distance` of that piece alone to
-    ~1e-12 m.  Radius tapers are linear in the (clamped) projection parameter.
+    ~1e-12 m.  Radius tapers are linear in the (clamped) projection parameter, and the
+    distance to a tapered (conical) wall is scaled by cos(atan(dr/ds)) as in numpy.
     Fixed assignment, re-assigned with :func:`nearest_piece` between solves
     (shared/notes/casadi-nlp.md).
     """
@@ -482,7 +489,7 @@ def casadi_tube_distance(problem, p, piece_index: int):
         dist = ca.sqrt((rho - pr.R) ** 2 + z * z + eps2)
         t = ca.atan2(y, x) / pr.phi
     if pr.r1 == pr.r0:
-        radius = pr.r0
-    else:
-        radius = pr.r0 + ca.fmin(ca.fmax(t, 0.0), 1.0) * (pr.r1 - pr.r0)
-    return radius - dist
+        return pr.r0 - dist
+    radius = pr.r0 + ca.fmin(ca.fmax(t, 0.0), 1.0) * (pr.r1 - pr.r0)
+    cosa = 1.0 / math.sqrt(1.0 + ((pr.r1 - pr.r0) / pr.length) ** 2)    # cone wall (taper)
+    return (radius - dist) * cosa

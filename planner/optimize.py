@@ -33,15 +33,28 @@ Formulation
   cycle (free otherwise).  A partition only changes constraint bounds, so one
   built solver serves every candidate partition.
 * **Objective**: the mechanics model's predicted wall force over the execution
-  (peak through an epigraph variable, plus the mean; :class:`ForceModel`), a
-  friction cost on bends above the gentle 10 deg when sharp bends are allowed,
-  and the execution time (fewer cycles = fewer jam switches), which is constant
-  for a partition and enters the outer, discrete choice.
-* **Discrete choices** (partition, FJM order ES1..ES4) are enumerated with warm
-  starts: candidate partitions from a segmented-least-squares DP over the
-  warm-start bends at several cycle prices (plus one slot per cycle), then the
-  strategies on the best partition.  ``partitions="exhaustive"`` enumerates
-  every composition (for the measurement in ``bench/plan.md``).
+  (:class:`MechanicsForceModel`, ``planner.mechanics.casadi_force_terms``: per stage
+  of the insertion the smooth peak contact force, plus the mean; the peak enters
+  through an epigraph variable), a friction cost on bends above the gentle 10 deg
+  when sharp bends are allowed, and the execution time (fewer cycles = fewer jam
+  switches), which is constant for a partition and enters the discrete choice.
+  The force core embeds a Newton rootfinder per stage; its exact Hessian costs
+  ~90 ms per evaluation (12 slots), so the NLP carries its first-order model about
+  the current bends with a proximal term and a trust region on every bend, and
+  :meth:`ChainNLP.solve` re-linearises at each accepted step (a step is accepted
+  only if the *true* force merit decreases).  The geometry stays exact.
+  3D problems (the mechanics model is planar) use :class:`ClearanceForceModel`,
+  a smooth wall-proximity stand-in, and say so in the plan.
+* **Discrete choices**: candidate partitions from a segmented-least-squares DP over
+  the designed bends at several cycle prices (plus one slot per cycle), screened
+  with one linearisation shared by all (each a warm-started NLP), the best two
+  refined; ``partitions="exhaustive"`` enumerates every composition (``bench/plan.md``
+  compares them).  The CasADi core cannot see the FJM order or how one tendon
+  command steers several joints, so :func:`choose_by_simulation` decides between the
+  refined candidates and among ES1..ES4 with the full simulation
+  (``planner.mechanics.simulate``): exact enumeration of 4 orders, cheaper and
+  simpler than a mixed-integer solve (the notes measured bonmin's B-BB slower than
+  enumerating the 4 NLPs, its other algorithms infeasible on this nonconvex class).
 * A failed solve raises :class:`~planner.errors.SolveFailedError` carrying the
   solver status, the violated constraints and the last iterate; there is no
   silent fallback.
@@ -251,7 +264,7 @@ class _Regions:
 
     PARAM_ROWS = 13  # a (3), t (3), al, w (3), bound, sign (+1 interior, -1 exterior), scale
 
-    def __init__(self, problem, clearance: float):
+    def __init__(self, problem, clearance: float, near_points=None, near: float = 0.03):
         self.problem = problem
         self.clr = float(clearance)  # body radius + margin + slack, m
         tubes = []
@@ -266,6 +279,18 @@ class _Regions:
         self.tubes = tubes
         self.chambers = list(problem.chambers)
         self.obstacles = list(problem.obstacles)
+        self.skipped = []
+        if near_points is not None and len(self.obstacles):
+            # obstacles farther than ``near`` beyond the clearance from every point of
+            # the start chain get no constraint slot (the final check still sees them)
+            P = np.asarray(near_points, float)
+            keep = []
+            for o in self.obstacles:
+                if float(np.min(self.solid_sdf(o, P))) < self.clr + near:
+                    keep.append(o)
+                else:
+                    self.skipped.append(o.name)
+            self.obstacles = keep
         kinds = {c.kind for c in self.chambers}
         self.c_int = 6 if "box" in kinds else 3 if "cylinder" in kinds else 1
         self.C = self.c_int + len(self.obstacles)
@@ -549,13 +574,15 @@ class MechanicsForceModel(ForceModel):
 
 
 class ClearanceForceModel(ForceModel):
-    """Stand-in force model: a smooth wall-contact force from the body's offset from
-    the channel axis (used only when the mechanics core is unavailable).
+    """Stand-in force model for problems the mechanics model cannot simulate (3D) or
+    when its core is unavailable: a smooth wall-proximity penalty, NOT the mechanics.
 
-    Per sample ``f = k softplus((|offset| - free) / w) w`` (mN) with ``free`` the
-    clearance the body may use before it touches (half of the tube's spare
-    radius), i.e. a penalty contact that grows linearly once the body is pushed
-    within ``free`` of the wall.  This is NOT the paper's mechanics.
+    Per sample and region slot, with ``c`` the clearance beyond the required margin
+    (mm; from the region constraint, exact at the wall),
+    ``f = k w softplus((free - c) / w)`` (mN): it grows like ``k (free - c)`` once
+    the body comes within ``free`` of the margin boundary, i.e. it keeps the body
+    where a deflection of ``free`` would not touch.  Defaults k = 50 mN/mm,
+    w = 0.3 mm, free = 1.25 mm.
     """
 
     name = "clearance-stand-in"
@@ -637,7 +664,8 @@ class ChainNLP:
 
     def __init__(self, problem, n: int, *, mode: str = "fjm", solver: str = "ipopt",
                  solver_options: dict | None = None, force_model: ForceModel | None = None,
-                 weights: Weights | None = None, clearance_slack: float = 1e-4):
+                 weights: Weights | None = None, clearance_slack: float = 1e-4,
+                 near_bends=None):
         t0 = time.perf_counter()
         if not ca.has_nlpsol(solver):
             raise BadInputError(f"unknown NLP solver {solver!r}: CasADi provides e.g. ipopt, "
@@ -653,7 +681,13 @@ class ChainNLP:
         self.lim = problem.bend_limit
         self.gentle = spec.bend_limit_gentle
         self.force_model = force_model or default_force_model(problem, mode, n)
-        self.regions = _Regions(problem, spec.radius + problem.margin + clearance_slack)
+        near = None
+        if near_bends is not None:
+            fk = chain_fk(problem, near_bends)
+            near = np.concatenate([fk.poles[:, 0], 0.5 * (fk.poles[:, 0] + fk.poles[:, 1]),
+                                   fk.poles[:, 1]])
+        self.regions = _Regions(problem, spec.radius + problem.margin + clearance_slack,
+                                near_points=near)
         C = self.C = self.regions.C
         r, L = spec.cap_radius / _S, spec.segment_length / _S
         step0, step = _step_functions(dim, r, L)
@@ -1181,17 +1215,19 @@ def optimize(problem, search_result=None, mode: str = "fjm", solver: str = "ipop
     n = warm_bends.shape[0]
     if nlp is None:
         nlp = ChainNLP(problem, n, mode=mode, solver=solver, solver_options=solver_options,
-                       force_model=force_model, weights=weights)
+                       force_model=force_model, weights=weights, near_bends=warm_bends)
     say(f"NLP built: {n} slots, {nlp.nxv} variables, {nlp.ng} constraints, "
         f"{nlp.build_time_s * 1e3:.0f} ms")
     kmax = max(1, int(max_cycle_segments))
     if isinstance(partitions, str):
         if partitions == "dp":
+            # the DP runs on the designed bends when the problem has them for this chain
+            # length (the search's bends are noisy, so they split cycles needlessly)
             sets = [warm_bends]
             try:
                 ref = np.asarray(problem.reference_bends(), float)
                 if ref.shape == warm_bends.shape:
-                    sets.append(ref)
+                    sets = [ref]
             except Exception:  # noqa: BLE001 - reference bends are optional here
                 pass
             cands = candidate_partitions(sets, kmax)
@@ -1219,7 +1255,11 @@ def optimize(problem, search_result=None, mode: str = "fjm", solver: str = "ipop
     fpar0 = fm.values(warm_bends, cands[0], first) if fm.sequential else None
     screened: list[SolveRecord] = []
     for i, part in enumerate(cands):
-        rec = nlp.solve(part, first, warm_bends, max_outer=1, fparams=fpar0)
+        # warm start from the previous candidate's solution (projected onto this
+        # partition): a few iterations instead of a cold start
+        prev = screened[-1].x if screened else None
+        rec = nlp.solve(part, first, warm_bends if prev is None else None, x0=prev,
+                        max_outer=1, fparams=fpar0)
         records.append(rec)
         if rec.success:
             screened.append(rec)
@@ -1238,10 +1278,11 @@ def optimize(problem, search_result=None, mode: str = "fjm", solver: str = "ipop
                 refined.append(rec)
             if rec.success and rec.total < best.total:
                 best = rec
+        if best is not None:
+            say(f"refined the best {min(len(screened), refine_top)} partition(s): "
+                f"{len(best.partition)} cycles, peak {best.force_peak_mN:.1f} mN")
     else:
         refined = screened[: max(1, int(refine_top))]
-        say(f"refined the best {min(len(screened), refine_top)} partition(s): "
-            f"{len(best.partition)} cycles, peak {best.force_peak_mN:.1f} mN")
     if best is not None and len(strategies) > 1 and fm.depends_on_strategy:
         for s in strategies[1:]:
             rec = nlp.solve(best.partition, s, x0=best.x)

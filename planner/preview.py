@@ -105,6 +105,13 @@ def _new_figure(width_in: float, height_in: float, dpi: int = 100) -> Figure:
     return fig
 
 
+def _umask_mode() -> int:
+    """File mode a plain ``open(..., 'w')`` would give (0666 minus the umask)."""
+    mask = os.umask(0)
+    os.umask(mask)
+    return 0o666 & ~mask
+
+
 def atomic_savefig(fig: Figure, path: str | os.PathLike, **kwargs) -> Path:
     """Save ``fig`` to ``path`` through a temp file in the same directory and a rename.
 
@@ -118,6 +125,7 @@ def atomic_savefig(fig: Figure, path: str | os.PathLike, **kwargs) -> Path:
     os.close(fd)
     try:
         fig.savefig(tmp, format=fmt, **kwargs)
+        os.chmod(tmp, _umask_mode())   # mkstemp creates 0600
         os.replace(tmp, path)
     except BaseException:
         Path(tmp).unlink(missing_ok=True)
@@ -968,7 +976,7 @@ def save_preview(plan: Mapping, problem, path: str | os.PathLike, *, dpi: int = 
                  **kwargs) -> FigureManifest:
     """Build the preview (see :func:`build_preview`) and write it atomically to ``path``."""
     fig, manifest = build_preview(plan, problem, **kwargs)
-    atomic_savefig(fig, path, dpi=dpi)
+    atomic_savefig(fig, path, dpi=dpi, bbox_inches="tight", pad_inches=0.15)
     return manifest
 
 
@@ -1082,13 +1090,14 @@ def animate_plan(plan: Mapping, problem, path: str | os.PathLike, *, states=None
         r = _mm(np.broadcast_to(np.asarray(ch.radius, dtype=float), (len(p),)))[:, None]
         for sgn in (1, -1):
             w = p + sgn * nrm * r
-            ax.plot(w[:, 0], w[:, 1], color="#6f6f6f", lw=0.8, zorder=3)
+            ax.plot(w[:, 0], w[:, 1], color="#5b8fd0", lw=0.8, ls=(0, (3, 2)), zorder=3)
     for cp in problem.checkpoints:
         c = _mm(cp.position)[[i, j]]
         ax.plot(*c, marker="o", mfc="none", mec=CHECKPOINT_COLOUR, ms=8, zorder=4)
         ax.text(c[0], c[1], f"  {cp.name}", color="#7fb2ff", fontsize=8, zorder=4)
     title = ax.set_title("", fontsize=9)
-    fig.supxlabel(f"grey: body, white: swept outside the body ({source})", fontsize=7)
+    fig.supxlabel(f"grey: body, white: swept outside the body, dashed: channel walls "
+                  f"({source})", fontsize=7)
 
     def raster(poly):
         inside = np.zeros(swept.shape, dtype=bool)
@@ -1127,6 +1136,7 @@ def animate_plan(plan: Mapping, problem, path: str | os.PathLike, *, states=None
                     fig.set_layout_engine("none")
                     laid_out = True
                 writer.grab_frame()
+        os.chmod(tmp, _umask_mode())
         os.replace(tmp, path)
     except BaseException:
         Path(tmp).unlink(missing_ok=True)
@@ -1174,71 +1184,85 @@ def build_report(traces: Mapping[str, tuple[np.ndarray, np.ndarray]], *,
                  tables: Mapping[str, Mapping] | None = None,
                  phases: Sequence[tuple[str, float, float]] = (),
                  events: Sequence[tuple[float, str]] = (),
+                 motion: tuple[np.ndarray, np.ndarray] | None = None,
                  title: str = "Execution report",
-                 time_label: str = "time (s)") -> tuple[Figure, FigureManifest]:
+                 time_label: str = "time (s)", note: str | None = None
+                 ) -> tuple[Figure, FigureManifest]:
     """Force traces per checkpoint over time (paper Fig. 5) and the Table II style table.
 
     traces: checkpoint name -> (t (K,) s, force (K,) mN) readings; a checkpoint with
         no readings gets an empty panel that says so.
     tables: column label -> forces_mN dict ({checkpoint: {phase1..3: mN|None}}), e.g.
         {"predicted (fjm)": ..., "measured (fjm)": ...}; see :func:`force_table_rows`.
-    phases: (label, t_start, t_end) spans shaded on every trace (phase I/II/III).
+    phases: (label, t_start, t_end) spans shaded on every panel (phase I/II/III).
     events: (t, label) thin vertical markers (e.g. cycle starts).
+    motion: (t (M,) s, base (M,) mm): the executed base advance, drawn as the top panel.
+    note: a line printed where the table would be when there is none.
     Returns (Figure, FigureManifest) with the table rows in ``manifest.table``.
     """
     names = list(traces)
-    n = len(names)
+    panels: list[tuple[str, np.ndarray, np.ndarray]] = []
+    if motion is not None and len(motion[0]):
+        panels.append(("__motion__", *(np.asarray(a, dtype=float) for a in motion)))
+    panels += [(nm, *(np.asarray(a, dtype=float) for a in traces[nm])) for nm in names]
+    n = len(panels)
     n_rows = len(names) + 1
     fig = _new_figure(12.0, 2.2 * n + 0.32 * n_rows + 1.6)
     gs = fig.add_gridspec(n + 1, 1, height_ratios=[1.0] * n + [0.16 * n_rows + 0.25])
     axes_titles = {}
     share = None
     phase_colours = ["#e8f0fe", "#fdf2e0", "#e9f7ec"]
-    legend_labels = []
-    for k, name in enumerate(names):
+    handles, legend_labels = [], []
+    for k, (name, t, f) in enumerate(panels):
         ax = fig.add_subplot(gs[k, 0], sharex=share)
         share = share or ax
-        t, f = (np.asarray(a, dtype=float) for a in traces[name])
         for q, (lab, t0, t1) in enumerate(phases):
-            ax.axvspan(t0, t1, color=phase_colours[q % 3], zorder=0,
-                       label=f"phase {lab}" if k == 0 else None)
+            ax.axvspan(t0, t1, color=phase_colours[q % 3], zorder=0, label=f"phase {lab}")
         for te, _lab in events:
             ax.axvline(te, color="#bbbbbb", lw=0.5, zorder=1)
-        ax.plot(t, f, color=CHECKPOINT_COLOUR, lw=1.2, zorder=3,
-                label="measured force" if k == 0 else None)
-        if not len(f):
-            ax.text(0.5, 0.5, "no readings from this checkpoint", transform=ax.transAxes,
-                    ha="center", va="center", color="#888888")
-        top = 1.0
-        if len(f) and np.nanmax(f) > 0.05:
-            km = int(np.nanargmax(f))
-            ax.plot(t[km], f[km], "v", color="#d62728", zorder=4,
-                    label="peak" if k == 0 else None)
-            ax.annotate(f"peak {f[km]:.1f} mN", (t[km], f[km]), xytext=(5, -2),
-                        textcoords="offset points", fontsize=8, color="#d62728", va="top")
-            top = max(top, float(np.nanmax(f)))
-        ax.set_ylim(min(0.0, float(np.nanmin(f)) if len(f) else 0.0), top * 1.25)
-        ax.ticklabel_format(axis="y", useOffset=False, style="plain")
-        ax.set_ylabel(f"{name}\nforce (mN)")
+        if name == "__motion__":
+            ax.plot(t, f, color="#444444", lw=1.4, zorder=3, label="base position")
+            ax.set_ylabel("base (mm)")
+            ttl = "executed base advance (the tip's route position)"
+            axes_titles["motion"] = ttl
+        else:
+            ax.plot(t, f, color=CHECKPOINT_COLOUR, lw=1.2, zorder=3, label="measured force")
+            if not len(f):
+                ax.text(0.5, 0.5, "no readings from this checkpoint", transform=ax.transAxes,
+                        ha="center", va="center", color="#888888")
+            top = 1.0
+            if len(f) and np.nanmax(f) > 0.05:
+                km = int(np.nanargmax(f))
+                ax.plot(t[km], f[km], "v", color="#d62728", zorder=4, label="peak")
+                ax.annotate(f"peak {f[km]:.1f} mN", (t[km], f[km]), xytext=(5, -2),
+                            textcoords="offset points", fontsize=8, color="#d62728",
+                            va="top")
+                top = max(top, float(np.nanmax(f)))
+            ax.set_ylim(min(0.0, float(np.nanmin(f)) if len(f) else 0.0), top * 1.25)
+            ax.ticklabel_format(axis="y", useOffset=False, style="plain")
+            ax.set_ylabel(f"{name}\nforce (mN)")
+            ttl = f"checkpoint '{name}'"
+            axes_titles[f"trace:{name}"] = ttl
         ax.grid(True, alpha=0.3)
-        ttl = f"checkpoint '{name}'"
         ax.set_title(ttl, fontsize=10, loc="left")
-        axes_titles[f"trace:{name}"] = ttl
-        if k == 0:
-            handles, legend_labels = ax.get_legend_handles_labels()
-            if events:
-                from matplotlib.lines import Line2D
-                handles.append(Line2D([], [], color="#bbbbbb", lw=0.8))
-                legend_labels.append("cycle start")
-            fig.legend(handles, legend_labels, fontsize=8, loc="outside lower center",
-                       ncol=len(handles))
+        for h, lab in zip(*ax.get_legend_handles_labels(), strict=True):
+            if lab not in legend_labels:
+                handles.append(h)
+                legend_labels.append(lab)
         if k < n - 1:
             ax.tick_params(labelbottom=False)
         else:
             ax.set_xlabel(time_label)
+    if events:
+        from matplotlib.lines import Line2D
+        handles.append(Line2D([], [], color="#bbbbbb", lw=0.8))
+        legend_labels.append("cycle start")
+    if handles:
+        fig.legend(handles, legend_labels, fontsize=8, loc="outside lower center",
+                   ncol=len(handles))
     ax_t = fig.add_subplot(gs[n, 0])
     ax_t.axis("off")
-    rows = force_table_rows(tables or {}, names) if tables else []
+    rows = force_table_rows(tables or {}, names) if tables and names else []
     if rows and len(rows[0]) > 1:
         tab = ax_t.table(cellText=rows[1:], colLabels=rows[0], loc="center", cellLoc="center")
         tab.auto_set_font_size(False)
@@ -1250,7 +1274,7 @@ def build_report(traces: Mapping[str, tuple[np.ndarray, np.ndarray]], *,
             elif c > 0:
                 cell.get_text().set_color(_column_colour(rows[0][c]))
     else:
-        ax_t.text(0.5, 0.5, "no force table (the journal has no checkpoint readings)",
+        ax_t.text(0.5, 0.5, note or "no force table (the journal has no checkpoint readings)",
                   ha="center", va="center", transform=ax_t.transAxes)
     ttl = "highest mean force per segment (mN), per checkpoint and phase (paper Table II)"
     ax_t.set_title(ttl, fontsize=10)
@@ -1266,7 +1290,7 @@ def build_report(traces: Mapping[str, tuple[np.ndarray, np.ndarray]], *,
 def save_report(traces, path: str | os.PathLike, *, dpi: int = 110, **kwargs) -> FigureManifest:
     """Build the report (see :func:`build_report`) and write it atomically to ``path``."""
     fig, manifest = build_report(traces, **kwargs)
-    atomic_savefig(fig, path, dpi=dpi)
+    atomic_savefig(fig, path, dpi=dpi, bbox_inches="tight", pad_inches=0.15)
     return manifest
 
 

@@ -34,6 +34,10 @@ FORMAT = "jsnake-problem/1"
 SCHEMA_RESOURCE = "schema/problem.schema.json"
 #: Default centreline sample spacing, m.
 SAMPLE_DS = 0.0005
+#: Largest length or coordinate a file may give, mm (10 m: keeps sampling bounded).
+MAX_MM = 10000.0
+#: Largest robot.segment_count a problem file may ask for.
+MAX_SEGMENTS = 1000
 _EPS = 1e-12
 
 
@@ -381,9 +385,18 @@ class _Table:
 
     def num(self, key, default=_REQUIRED, *, positive=False, nonneg=False, lo=None, hi=None,
             unit=""):
-        exp = "a positive number" if positive else "a number >= 0" if nonneg else "a number"
-        if lo is not None and hi is not None:
+        if unit.startswith("mm") and hi is None:
+            hi = MAX_MM                      # keeps sampling bounded (10 m)
+            if lo is None and not (positive or nonneg):
+                lo = -MAX_MM
+        if positive:
+            exp = "a positive number" + (f" up to {hi:g}" if hi is not None else "")
+        elif nonneg:
+            exp = "a number >= 0" + (f" and <= {hi:g}" if hi is not None else "")
+        elif lo is not None and hi is not None:
             exp = f"a number between {lo:g} and {hi:g}"
+        else:
+            exp = "a number"
         if unit:
             exp += f" ({unit})"
         v = self.raw(key, default, exp)
@@ -457,8 +470,9 @@ def _vec(ctx, path, v, *, unit=False, mm=True, default=_REQUIRED):
     ok_len = (2, 3) if ctx.dim == 2 else (3,)
     if (not isinstance(v, list) or len(v) not in ok_len or not all(
             isinstance(x, (int, float)) and not isinstance(x, bool) and math.isfinite(x)
-            for x in v)):
-        ctx.fail(path, _show(v), exp)
+            and abs(x) <= MAX_MM for x in v)):
+        ctx.fail(path, _show(v), exp + (f" (each within +-{MAX_MM:g})" if mm and not unit
+                                         else ""))
     a = np.zeros(3)
     a[:len(v)] = [float(x) for x in v]
     if ctx.dim == 2 and a[2] != 0.0:
@@ -604,7 +618,7 @@ def _build_piece(ctx, raw, path, st: _State, prims, robot, ci, pi):
         raise ProblemFileError(
             f"{ctx.name}: missing field '{path}.kind' (expected one of "
             f"{', '.join(_PIECE_KEYS)}).", file=ctx.file, field=f"{path}.kind")
-    if kind not in _PIECE_KEYS:
+    if not isinstance(kind, str) or kind not in _PIECE_KEYS:
         close = difflib.get_close_matches(str(kind), list(_PIECE_KEYS), n=1)
         ctx.fail(f"{path}.kind", _show(kind), "one of " + ", ".join(f'"{k}"' for k in _PIECE_KEYS),
                  f"Did you mean \"{close[0]}\"?" if close else "")
@@ -637,7 +651,8 @@ def _build_piece(ctx, raw, path, st: _State, prims, robot, ci, pi):
         r0, r1 = _piece_radii(ctx, tb, st, robot)
         R = units.mm_to_m(tb.num("radius_mm", positive=True, unit="mm"))
         pitch = units.mm_to_m(tb.num("pitch_mm", nonneg=True, unit="mm per turn"))
-        ang = units.deg_to_rad(tb.num("angle_deg", positive=True, unit="deg"))
+        ang = units.deg_to_rad(tb.num("angle_deg", positive=True, hi=7200.0,
+                                      unit="deg, at most 20 turns"))
         hand = tb.str_("handedness", "right", choices=("right", "left"))
         m = _turn_vector(ctx, tb, st)
         st.radius = r0
@@ -688,8 +703,8 @@ def _build_polyline(ctx, tb: _Table, st: _State, prims, robot, path, ci, pi):
         radii = []
         for k, d in enumerate(dr):
             p = _join(tb.p("inner_diameters_mm"), k)
-            if isinstance(d, bool) or not isinstance(d, (int, float)) or not d > 0:
-                ctx.fail(p, _show(d), "a positive number (mm)")
+            if (isinstance(d, bool) or not isinstance(d, (int, float)) or not 0 < d <= MAX_MM):
+                ctx.fail(p, _show(d), f"a positive number up to {MAX_MM:g} (mm)")
             _check_diameter(ctx, p, units.mm_to_m(float(d)), robot)
             radii.append(0.5 * units.mm_to_m(float(d)))
     else:
@@ -845,7 +860,7 @@ def _build_solid(ctx, raw, path, cls, allowed):
     if shape is None:
         raise ProblemFileError(f"{ctx.name}: missing field '{path}.shape' (expected one of "
                                f"{', '.join(allowed)}).", file=ctx.file, field=f"{path}.shape")
-    if shape not in allowed:
+    if not isinstance(shape, str) or shape not in allowed:
         ctx.fail(f"{path}.shape", _show(shape), "one of " + ", ".join(f'"{a}"' for a in allowed))
     tb = _Table(ctx, raw, path, _SOLID_KEYS[shape])
     name = tb.str_("name", f"{path}")
@@ -856,7 +871,8 @@ def _build_solid(ctx, raw, path, cls, allowed):
         size = tb.raw("size_mm", expected="an array of sizes in mm")
         okn = (2, 3) if ctx.dim == 2 else (3,)
         if (not isinstance(size, list) or len(size) not in okn or not all(
-                isinstance(x, (int, float)) and not isinstance(x, bool) and x > 0 for x in size)):
+                isinstance(x, (int, float)) and not isinstance(x, bool) and 0 < x <= MAX_MM
+                for x in size)):
             ctx.fail(tb.p("size_mm"), _show(size),
                      f"an array of {' or '.join(map(str, okn))} positive sizes in mm "
                      "(full edge lengths along the box's local x, y, z)")
@@ -900,7 +916,7 @@ def _build_prism(ctx, tb: _Table, cls, name):
     ok = isinstance(raw, list) and len(raw) >= 3 and all(
         isinstance(q, list) and len(q) == 2 and all(
             isinstance(x, (int, float)) and not isinstance(x, bool) and math.isfinite(x)
-            for x in q) for q in raw)
+            and abs(x) <= MAX_MM for x in q) for q in raw)
     if not ok:
         ctx.fail(tb.p("polygon_mm"), _show(raw), "an array of at least 3 [x, y] points in mm "
                  "(the outline in the prism's local x-y plane)")
@@ -912,8 +928,8 @@ def _build_prism(ctx, tb: _Table, cls, name):
     if tb.has("z_range_mm"):
         zr = tb.raw("z_range_mm")
         if (not isinstance(zr, list) or len(zr) != 2 or not all(
-                isinstance(x, (int, float)) and not isinstance(x, bool) for x in zr)
-                or not zr[1] > zr[0]):
+                isinstance(x, (int, float)) and not isinstance(x, bool) and abs(x) <= MAX_MM
+                for x in zr) or not zr[1] > zr[0]):
             ctx.fail(tb.p("z_range_mm"), _show(zr), "[z_min, z_max] in mm with z_max > z_min")
         z0, z1 = (units.mm_to_m(float(x)) for x in zr)
     elif ctx.dim == 2:
@@ -1052,6 +1068,12 @@ def problem_from_dict(data: dict, *, file: str | None = None, sha256: str = "",
     if not isinstance(robot_raw, dict):
         ctx.fail("robot", _show(robot_raw), "a table of robot parameters")
     robot = RobotSpec.from_mm_dict(robot_raw, file=ctx.name, prefix="robot")
+    if robot.segment_count > MAX_SEGMENTS:
+        ctx.fail("robot.segment_count", str(robot.segment_count),
+                 f"at most {MAX_SEGMENTS} segments")
+    if units.m_to_mm(max(robot.segment_length, robot.diameter)) > MAX_MM:
+        ctx.fail("robot.segment_length_mm", f"{units.m_to_mm(robot.segment_length):g}",
+                 f"a robot no larger than {MAX_MM:g} mm per segment")
 
     # entry
     et = top.table("entry", _ENTRY_KEYS)

@@ -103,9 +103,9 @@ COARSE_FACTOR = 3.0
 COARSE_MIN = 0.006
 #: control u in [-1, 1] -> deviation DEVIATION * lim * u^3 from the pursuit bend
 DEVIATION = float(os.environ.get("JSNAKE_DEVIATION", "2.0"))
-#: a fresh tree (restart) after this many seconds without a verified path; doubles each time
-RESTART_BUDGET_2D = 0.25
-RESTART_BUDGET_3D = 1.0
+#: a fresh tree (restart) after this many propagations without a verified path; doubles
+RESTART_PROPAGATIONS_2D = 3000
+RESTART_PROPAGATIONS_3D = 3000
 #: a control is applied for 1..MAX_CONTROL_STEPS consecutive joints
 MAX_CONTROL_STEPS = int(os.environ.get("JSNAKE_MAX_STEPS", "8"))
 GOAL_BIAS = float(os.environ.get("JSNAKE_GOAL_BIAS", "0.1"))
@@ -199,7 +199,12 @@ class ClearanceField:
         self.nblocks = tuple(int(math.ceil(s / self.block)) for s in self.shape)
         self.done = np.zeros(self.nblocks, dtype=bool)
         self.evaluated = 0
-        self._corners = np.array(np.meshgrid(*[[0, 1]] * d, indexing="ij")).reshape(d, -1).T
+        self._bits = np.array(np.meshgrid(*[[0, 1]] * d, indexing="ij")).reshape(d, -1).T
+        self._strides = np.array(self.values.strides, dtype=np.int64) // self.values.itemsize
+        self._coff = self._bits @ self._strides
+        self._vflat = self.values.reshape(-1)
+        self._inv_h = 1.0 / self.h
+        self._hi_idx = np.array(self.shape, dtype=np.int64) - 1
 
     def _fill(self, node_idx: np.ndarray) -> None:
         """Compute every block that contains one of ``node_idx`` (K, dim) ints."""
@@ -231,24 +236,27 @@ class ClearanceField:
         p = np.asarray(points, dtype=float)[..., : self.dim]
         shp = p.shape[:-1]
         p = p.reshape(-1, self.dim)
-        f = (p - self.lo[None, :]) / self.h
+        f = (p - self.lo) * self._inv_h
         i0 = np.floor(f).astype(np.int64)
-        t = f - i0
-        inside = np.all((i0 >= 0) & (i0 < np.array(self.shape) - 1), axis=1)
-        out = np.full(len(p), -np.inf)
-        if not inside.any():
+        inside = ((i0 >= 0) & (i0 < self._hi_idx)).all(axis=1)
+        if not inside.all():
+            out = np.full(len(p), -np.inf)
+            if inside.any():
+                out[inside] = self(p[inside])
             return out.reshape(shp)
-        i0 = i0[inside]
-        t = t[inside]
-        corner_idx = i0[:, None, :] + self._corners[None, :, :]          # (N, 2^d, d)
-        vals = self.values[tuple(np.moveaxis(corner_idx, -1, 0))]
+        t = f - i0
+        idx = (i0 @ self._strides)[:, None] + self._coff[None, :]           # (N, 2^d)
+        vals = self._vflat[idx]
         bad = vals == 0.0
         if bad.any():
-            self._fill(corner_idx[bad])
-            vals = self.values[tuple(np.moveaxis(corner_idx, -1, 0))]
-        w = np.where(self._corners[None, :, :] == 1, t[:, None, :], 1.0 - t[:, None, :]).prod(-1)
-        out[inside] = (w * vals).sum(axis=1)
-        return out.reshape(shp)
+            nodes = np.stack(np.unravel_index(idx[bad], self.shape), axis=1)
+            self._fill(nodes)
+            vals = self._vflat[idx]
+        T = np.stack([1.0 - t, t], axis=2)                                  # (N, d, 2)
+        w = T[:, 0, self._bits[:, 0]]
+        for k in range(1, self.dim):
+            w = w * T[:, k, self._bits[:, k]]
+        return (w * vals).sum(axis=1).reshape(shp)
 
 
 def _solid_extent(s) -> np.ndarray:
@@ -941,22 +949,27 @@ def _ompl_search(problem, planner: str, seed: int, time_limit: float, refine: bo
     refine_info: dict = {}
     t_ompl = 0.0
     found = None
-    attempt_budget = RESTART_BUDGET_2D if two_d else RESTART_BUDGET_3D
-    attempt_start = time.perf_counter()
+    # restarts are counted in propagations, not seconds, so that a seed reproduces the
+    # search on a loaded machine too (only the overall time limit depends on the clock)
+    attempt_budget = RESTART_PROPAGATIONS_2D if two_d else RESTART_PROPAGATIONS_3D
+    attempt_end = attempt_budget
+
+    def done() -> bool:
+        return bool(counters["propagations"] >= attempt_end
+                    or time.perf_counter() >= deadline)
+
+    ptc = ob.PlannerTerminationCondition(done)
     while True:
-        now = time.perf_counter()
-        remaining = deadline - now
-        if remaining <= 0:
+        if time.perf_counter() >= deadline:
             break
-        if now - attempt_start >= attempt_budget:       # restart with a fresh tree
+        if counters["propagations"] >= attempt_end:      # restart with a fresh tree
             del pl
             pl = new_planner()
             restarts += 1
-            attempt_budget *= 2.0
-            attempt_start = now
+            attempt_budget *= 2
+            attempt_end = counters["propagations"] + attempt_budget
         t0 = time.perf_counter()
-        pl.solve(ob.timedPlannerTerminationCondition(
-            min(remaining, attempt_budget - (t0 - attempt_start))))
+        pl.solve(ptc)
         t_ompl += time.perf_counter() - t0
         if not pdef.hasExactSolution():
             continue
@@ -992,7 +1005,7 @@ def _ompl_search(problem, planner: str, seed: int, time_limit: float, refine: bo
         "coarse_goal_m": coarse,
         "search_time_s": time.perf_counter() - t_child,
     }
-    del pl, new_planner, pdef, tipgoal, si, space, cspace, proj
+    del pl, ptc, new_planner, pdef, tipgoal, si, space, cspace, proj
     if found is None:
         return {"status": "failed", "info": info}
     x0, x, th, gm = found

@@ -105,8 +105,9 @@ class TwinParams:
         (stiffness of the body and of jammed/released FJMs, FJM channel friction,
         steering error and tendon coupling, the no-touch threshold and the real
         durations of every step, used as time weights of the per-segment means).
-    wall_friction : Coulomb friction body/wall.  The quasi-static model has none, so
-        the default is 0 (frictionless walls) for a like-for-like comparison.
+    wall_friction : Coulomb friction body/wall (default: the model's ``mu_wall``).  The
+        twin applies it as true contact friction in every step; the quasi-static model
+        as lagged dead loads while the body advances.
     """
 
     mech: object
@@ -122,12 +123,15 @@ class TwinParams:
         return f"mechanics params version {getattr(self.mech, 'version', '?')}"
 
 
-def params_from_mechanics(mech=None, wall_friction: float = 0.0) -> TwinParams:
+def params_from_mechanics(mech=None, wall_friction: float | None = None) -> TwinParams:
     """:class:`TwinParams` sharing the quasi-static model's calibrated parameters
-    (``planner.mechanics.load_params()`` if ``mech`` is None)."""
+    (``planner.mechanics.load_params()`` if ``mech`` is None); the wall friction is
+    the model's ``mu_wall`` unless given."""
     if mech is None:
         from .mechanics import load_params  # noqa: PLC0415
         mech = load_params()
+    if wall_friction is None:
+        wall_friction = float(getattr(mech, "mu_wall", 0.0))
     return TwinParams(mech=mech, wall_friction=float(wall_friction))
 
 
@@ -443,7 +447,9 @@ def build_mjcf(problem, *, params: TwinParams | None = None,
 <size memory="32M"/>
 <default>
   <joint armature="{st.armature:.9g}"/>
-  <default class="hinge"><joint type="hinge" axis="0 0 1" damping="0" limited="false"/></default>
+  <default class="hinge"><joint type="hinge" axis="0 0 1" damping="0" limited="true"
+      range="{-0.5 * spec.bend_limit_max:.9g} {0.5 * spec.bend_limit_max:.9g}"
+      solreflimit="0.004 1" solimplimit="0.95 0.99 0.001"/></default>
   <default class="seg"><geom contype="3" conaffinity="0" condim="3" friction="{mu:.9g} 0 0"
       solref="{solref}" solimp="0.95 0.99 0.0005" margin="0"/></default>
   <default class="wall"><geom contype="0" conaffinity="1" condim="3" friction="{mu:.9g} 0 0"
@@ -571,6 +577,7 @@ class TwinSim:
         self.slide_q = m.jnt_qposadr[nid(obj.mjOBJ_JOINT, "slide")]
         self.base_act = nid(obj.mjOBJ_ACTUATOR, "base_act")
         self._fric = np.zeros(m.nv)
+        self.fric_scale = 1.0
         self.geom_seg = np.full(m.ngeom, -1, dtype=int)
         self.geom_ring = np.full(m.ngeom, -1, dtype=int)
         self.geom_guide = np.zeros(m.ngeom, dtype=bool)
@@ -592,6 +599,8 @@ class TwinSim:
         rr = self.spec.cap_radius + 0.5 * self.L
         self.hinge_inertia = settings.armature + settings.segment_mass * rr * rr
         self.K = np.full(N, self.mech.k_body)
+        self.steer_on = False
+        self.steer_k = 1
         self.records: list[TwinRecord] = []
         self.max_penetration = 0.0     # deepest loaded contact seen, m
         self.max_tension = 0.0
@@ -668,7 +677,11 @@ class TwinSim:
         m.jnt_stiffness[self.jb] = kh
         m.qpos_spring[self.qa] = 0.5 * ref
         m.qpos_spring[self.qb] = 0.5 * ref
-        damp = 2.0 * self.st.damping_ratio * np.sqrt(kh * self.hinge_inertia)
+        kd = kh.copy()
+        ks = getattr(self.mech, "k_steer", None)
+        if self.steer_on and ks is not None:           # the tendon drive is a spring too
+            kd[: self.steer_k] += 2.0 * float(ks)
+        damp = 2.0 * self.st.damping_ratio * np.sqrt(kd * self.hinge_inertia)
         m.dof_damping[self.va] = damp
         m.dof_damping[self.vb] = damp
 
@@ -688,24 +701,28 @@ class TwinSim:
         return self.sigma * self.T * tc * arm
 
     def _steer_update(self) -> None:
-        """Integral control of the tension so that the mean head bend reaches the target
-        (the quasi-static model's constraint h . q = target, with T its multiplier)."""
+        """Tendon tension while steering (the quasi-static model's steering law).
+
+        With ``mech.k_steer`` (a position-controlled, compliant tendon drive):
+        ``T = k_steer / rho_t * sp(sigma (target - mean head bend))``, ``sp`` a smooth
+        positive part (a tendon cannot push).  Without it (older parameter sets): the
+        tension is integrated until the mean head bend reaches the target exactly."""
         if not self.steer_on:
             return
         k = self.steer_k
-        q = self.joint_angles()[:k]
-        err = self.steer_target - float(q.mean())
+        qh = float(self.joint_angles()[:k].mean())
+        err = self.sigma * (self.steer_target - qh)
         r, alpha = self.spec.cap_radius, self.spec.tendon_polar
-        x = alpha - 0.5 * self.sigma * float(q.mean())
-        arm = max(r * math.sin(x), 1e-4)
-        # d(torque)/dT = arm; d(restoring)/dq = K + T r cos(x) / 2 (the arm shrinks as the
-        # joint bends): integral gain from that linearisation, rate steer_rate
-        stiff = float(self.K[:k].mean()) + 0.5 * self.T * r * math.cos(x)
-        gain = self.st.steer_rate * self.m.opt.timestep * stiff / arm
-        T = self.T + gain * self.sigma * err
-        if T < 0.0:          # the other tendon takes over
-            self.sigma = -self.sigma
-            T = 0.0
+        ks = getattr(self.mech, "k_steer", None)
+        if ks is not None:
+            eps = 1e-4
+            T = float(ks) / self.spec.tendon_radial * 0.5 * (err + math.sqrt(err * err
+                                                                              + eps * eps))
+        else:
+            x = alpha - 0.5 * self.sigma * qh
+            arm = max(r * math.sin(x), 1e-4)
+            stiff = float(self.K[:k].mean()) + 0.5 * self.T * r * math.cos(x)
+            T = max(0.0, self.T + self.st.steer_rate * self.m.opt.timestep * stiff / arm * err)
         self.T = min(T, self.st.tendon_max)
         self.max_tension = max(self.max_tension, self.T)
 
@@ -740,7 +757,8 @@ class TwinSim:
         for i, direction in self.sliders:
             f = self.fjms[i]
             span = np.clip(jv + f.ext, 0.0, 1.0) * dep
-            mag = span * fjm_friction_force(self.spec, self.mech, bend, f.azimuth - gam)
+            mag = span * self.fric_scale * fjm_friction_force(self.spec, self.mech, bend,
+                                                              f.azimuth - gam)
             F += direction * mag
             mom += -rho * math.cos(f.azimuth) * direction * mag
         for j in np.nonzero(F)[0]:
@@ -899,6 +917,7 @@ class TwinSim:
 
         def on_step(k):
             s = 0.5 - 0.5 * math.cos(math.pi * (k + 1) / n)
+            self.fric_scale = _coulomb_ramp(k, n)
             self.base_target = a0 + s * slots * self.L
             self.d.ctrl[self.base_act] = self.base_target
             moved = self.base_slots() - b0
@@ -933,7 +952,8 @@ class TwinSim:
         self.sliders = [(i, 1.0 if dist > 0 else -1.0)]
 
         def on_step(k):
-            f.ext = e0 + dist * (k + 1) / n
+            f.ext = e0 + dist * (0.5 - 0.5 * math.cos(math.pi * (k + 1) / n))
+            self.fric_scale = _coulomb_ramp(k, n)
             if k % 4 == 0:
                 self.update_springs()
 
@@ -949,16 +969,11 @@ class TwinSim:
         ``signed_target`` rad and hold it (tension controlled)."""
         e = float(self.mech.steer_error)
         target = (1.0 - e) * float(signed_target)
-        head = float(self.joint_angles()[: int(k)].mean())
-        # pull the tendon on the side the head must turn to (a straight target from a
-        # bent head needs the opposite tendon); a held tension keeps its side
-        new_sigma = 1.0 if target - head >= 0 else -1.0
-        if self.T <= 0.0 or new_sigma != self.sigma:
-            self.T = 0.0
-            self.sigma = new_sigma
+        self.sigma = 1.0 if target >= 0 else -1.0     # the tendon on the target's side
         self.steer_k = int(k)
         self.steer_target = target
         self.steer_on = True
+        self.update_springs()
         self._run("steer", self.st.steer_time, self.mech.steer_time)
         self.settle()
 
@@ -966,8 +981,16 @@ class TwinSim:
         """Tendons go loose (Sec. III-C)."""
         self.steer_on = False
         self.T = 0.0
+        self.update_springs()
         self._run("slack", self.st.switch_time, self.mech.steer_time)
         self.settle()
+
+
+def _coulomb_ramp(k: int, n: int, v_eps: float = 0.2) -> float:
+    """Regularised Coulomb friction factor ``tanh(v / v_eps)`` for step ``k`` of a
+    smooth (cosine-profile) move of ``n`` steps, ``v`` = speed / peak speed: the sliding
+    friction builds up as the move starts and fades as it stops (no impulsive load)."""
+    return math.tanh(math.sin(math.pi * (k + 0.5) / n) / v_eps)
 
 
 def _project_s(route, pts, chunk: int = 4096) -> np.ndarray:
@@ -1154,7 +1177,7 @@ def make_sim(problem, params: TwinParams | None = None, settings: TwinSettings |
 
 def simulate(problem, bends=None, directions=None, cycles=None, mode: str = "fjm",
              strategy: str | None = "ES1", params=None, *, settings: TwinSettings | None = None,
-             wall_friction: float = 0.0, progress=None) -> TwinResult:
+             wall_friction: float | None = None, progress=None) -> TwinResult:
     """Replay an FTL execution in MuJoCo and measure the ring forces.
 
     Same call shape as :func:`planner.mechanics.simulate`.
@@ -1252,10 +1275,44 @@ def _metrics(problem, sim: TwinSim, recs, kappa, total) -> dict:
     body = np.vstack([last.prox[:total][::-1, :2], last.dist[:1, :2]])
     w = np.array([max(r.duration, 0.0) for r in recs])
     wf = np.array([r.wall_force for r in recs])
+    lam = float("nan")
+    try:
+        lam = _lambda_ftl(problem, recs, total)
+    except Exception:  # noqa: BLE001 - a metric must not sink the replay
+        pass
     return {
+        "lambda_ftl": lam,
         "tip_error_m": _m.tip_error(body[-1], planned[-1]),
         "shape_deviation_pct": _m.shape_deviation_pct(body, planned, spec.length),
         "peak_wall_force_n": float(wf.max()),
         "mean_wall_force_n": float(np.average(wf, weights=w)) if w.sum() > 0 else 0.0,
         "peak_ring_force_n": float(max(r.ring_force.max() for r in recs)),
     }
+
+
+def _lambda_ftl(problem, recs, total, window: int = 4, every: int = 10) -> float:
+    """lambda_FTL (paper eq. 3) over the last ``window`` segments of extension, from the
+    deployed body's rectangles in (a subsample of) the recorded states."""
+    from . import metrics as _m  # noqa: PLC0415
+    e = np.asarray(problem.entry.position, float)[:2]
+    dvec = np.asarray(problem.entry.direction, float)[:2]
+    start = max(0.0, recs[-1].inserted - window)
+    sel = [r for r in recs if r.inserted >= start - 1e-9]
+    sel = sel[::every] + [sel[-1]]
+    seq = []
+    L = problem.robot.segment_length
+    for r in sel:
+        rects = []
+        for j in range(len(r.prox)):
+            p, q = r.prox[j, :2], r.dist[j, :2]
+            a, b = float((p - e) @ dvec), float((q - e) @ dvec)
+            if b <= 1e-9 or r.inserted - 1.0 - j < -1.0:
+                continue
+            h = math.atan2(q[1] - p[1], q[0] - p[0])
+            if a < 0.0:                      # straddles the entry: the part beyond it
+                rects.append([e[0], e[1], h, min(L, b)])
+            else:
+                rects.append([p[0], p[1], h, L])
+        if rects:
+            seq.append(np.asarray(rects, float))
+    return _m.lambda_ftl(seq, problem.robot.diameter)

@@ -345,3 +345,20 @@ def test_cache_is_memoised_and_accepted_everywhere():
     q = GASTRIC.route[1][::50]
     np.testing.assert_array_equal(geometry.signed_distance(c1, q),
                                   geometry.signed_distance(GASTRIC, q))
+
+
+def test_regression_tapered_tube_was_not_1_lipschitz():
+    """Bug (hypothesis): in gastric_3d's 22 -> 27 mm taper, sd changed by 1.9557 mm over a
+    1.9531 mm step, because r(s) - rho ignores the cone's slope.  Now the wall distance of
+    a cone of slope k is (r(z) - rho) cos(atan k), closed form."""
+    p = _problem([{"kind": "straight", "length_mm": 30.0, "end_inner_diameter_mm": 30.0}])
+    k = 0.005 / 0.030
+    z = np.linspace(0.002, 0.028, 14)
+    rho = np.linspace(0.0, 0.009, 14)
+    q = np.stack([rho, np.zeros_like(rho), z], axis=1)
+    expect = (0.010 + k * z - rho) / math.sqrt(1 + k * k)
+    np.testing.assert_allclose(geometry.signed_distance(p, q), expect, atol=1e-15)
+    a = np.array([0.05203097, -0.02587057, 0.26494825])
+    b = a - np.array([0.001953125, 0.0, 0.0])
+    sa, sb = geometry.signed_distance(GASTRIC, np.stack([a, b]))
+    assert abs(sa - sb) <= 0.001953125 + 1e-12

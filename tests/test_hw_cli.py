@@ -10,6 +10,8 @@ import subprocess
 import sys
 import time
 
+import pytest
+
 from hw.commands import FjmExtend, Jam, example_ftl_schedule, schedule_to_json
 from hw.driver import Driver
 from hw.emulator import Emulator
@@ -100,3 +102,42 @@ def test_emulate_prints_port_and_takes_control_fifo(tmp_path):
         proc.wait(timeout=10)
     assert proc.returncode == 0
     assert not os.path.lexists(port)
+
+
+def _robot_plan(tmp_path, sched):
+    from planner.robot import RobotSpec
+    p = tmp_path / "plan.json"
+    p.write_text(json.dumps({"robot": RobotSpec().to_mm_dict(),
+                             "schedule": schedule_to_json(sched)}))
+    return str(p)
+
+
+def test_builtin_emulator_takes_the_plans_robot_table(capsys, tmp_path):
+    from hw.commands import PROTOTYPE_AXES, Home, Move, check_schedule
+    from hw.errors import InterlockViolation
+    from planner.commands.execute import board_table_for_plan
+
+    # 4 free joints after a 60 mm advance, steered by a 2.5 mm pull (0.625 mm per joint,
+    # about 11 deg each): beyond the prototype's head-only tendon travel (2 mm)
+    sched = [Home(), Move({"base": 60.0}, 6.0), Move({"tendon1": 2.5, "tendon3": -9.0}, 3.0)]
+    p = _robot_plan(tmp_path, sched)
+    table = board_table_for_plan(p)
+    assert table.steer_joints == 12 and table["tendon1"].max_mm > 2.5
+    check_schedule(sched, table)
+    with pytest.raises(InterlockViolation) as ei:
+        check_schedule(sched, PROTOTYPE_AXES)
+    assert ei.value.diagnostics["reason"] == "range"
+    assert main(["execute", p, "--time-scale", "0", "--quiet"]) == 0
+    assert "executed 3 of 3 steps" in capsys.readouterr().out
+
+
+def test_plan_with_impossible_head_bend_refused_before_anything_moves(capsys, tmp_path):
+    from hw.commands import Home, Move
+    # 2.5 mm on tendon 1 with no joint freed (no base advance): beyond any 15 deg bend
+    p = _robot_plan(tmp_path, [Home(), Move({"tendon1": 2.5, "tendon3": -9.0}, 3.0)])
+    from planner.commands.execute import board_table_for_plan
+    with Emulator(time_scale=0.0, table=board_table_for_plan(p)) as emu:
+        assert main(["execute", p, "--port", emu.path, "--quiet"]) == 2
+        assert emu.log == []
+    err = capsys.readouterr().err
+    assert "schedule[1]" in err and "15 deg limit" in err

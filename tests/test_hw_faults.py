@@ -158,3 +158,43 @@ def test_sequence_numbers_wrap_during_streaming():
         assert emu._tx_seq < 0xFFF8
         d.close()
         assert emu.audit(SCHED) == []
+
+
+def test_link_lost_then_resume(tmp_path):
+    from hw.errors import LinkLostError
+    journal = str(tmp_path / "j.jsonl")
+    faults = FaultInjector(seed=12)
+    with Emulator(time_scale=0.02, table=FAST_VAC, faults=faults) as emu:
+        d = Driver(emu.path, link_timeout_s=1.0)
+        d.open()
+        with pytest.raises(LinkLostError, match="--resume"):
+            d.execute(SCHED, journal_path=journal, progress=_at_step(
+                15, lambda: faults.inject("disconnect", seconds=2.0)))
+        d.close()
+        # the board's watchdog, not the host, made the robot safe
+        assert len(emu.watchdog_trips) == 1
+        snap = emu.snapshot()
+        assert all(snap["target_jammed"].values()) and snap["executing"] is None
+        time.sleep(1.1)                       # the cable is back
+        d = Driver(emu.path)
+        d.open()
+        res = d.execute(SCHED, journal_path=journal, resume=True)
+        d.close()
+        assert res.skipped_done >= 15 and res.executed + res.skipped_done == len(SCHED)
+        assert emu.audit(SCHED) == []
+
+
+def test_board_that_stays_busy_is_reported_stuck():
+    from hw.errors import HwError
+    faults = FaultInjector(seed=13)
+    with Emulator(time_scale=0.0, faults=faults) as emu:
+        d = Driver(emu.path, stall_s=0.5)
+        d.open()
+        with pytest.raises(HwError, match="stuck"):
+            d.execute(SCHED, progress=_at_step(
+                10, lambda: faults.inject("busy", burst=10**6)))
+        d.close()
+        snap = emu.snapshot()
+        assert all(snap["target_jammed"].values()) and snap["executing"] is None
+        steps = [e["tag"] for e in emu.executed() if e["tag"] < len(SCHED)]
+        assert len(steps) >= 10 and steps == list(range(len(steps)))

@@ -79,10 +79,12 @@ def test_tendon_steering_balances_the_joint_moment_of_eq1():
 def test_segment_resting_on_the_wall_carries_half_its_weight():
     # one soft-jointed segment in a straight horizontal tube, gravity across the tube: the
     # wall at its distal end carries m g / 2 (moment balance about the joint; the proximal
-    # end is held by the joint).  Tolerance 3 % for the rolling-cap offset and penalty.
-    env = reference_env(SPEC, np.zeros(12), gravity=(0.0, -9.81))
+    # end is held by the joint).  Small caps (r = 5 mm) make the joint a pin at the pole;
+    # tolerance 1 % (tilt of the segment and the penalty's penetration).
+    spec = RobotSpec(cap_radius=0.005)
+    env = reference_env(spec, np.zeros(12), gravity=(0.0, -9.81))
     params = MechanicsParams(k_body=1e-6, segment_mass=0.01, k_contact=2e4)
-    model = get_model(SPEC, 12, 0, params)
+    model = get_model(spec, 12, 0, params)
     sl = model.sl
     p = _free_params(model, 1)
     p[sl["K"]][0] = 1e-6
@@ -92,7 +94,7 @@ def test_segment_resting_on_the_wall_carries_half_its_weight():
         ev = model.evaluate(z, p)
         pm, phi = ev["pm"], ev["phi"].ravel()
         t = np.stack([np.cos(phi), np.sin(phi)], 1)
-        X = (pm[:, None, :] + np.asarray(SAMPLE_T)[None, :, None] * SPEC.segment_length
+        X = (pm[:, None, :] + np.asarray(SAMPLE_T)[None, :, None] * spec.segment_length
              * t[:, None, :]).reshape(-1, 2)
         idx, _s, _lat, ok = env.assign(X)
         p[sl["samp_a"]] = env.pts[idx].ravel()
@@ -104,7 +106,7 @@ def test_segment_resting_on_the_wall_carries_half_its_weight():
     f = ev["samp_f"].ravel()[:3]
     W = params.segment_mass * 9.81
     assert res < 1e-9
-    assert f[2] == pytest.approx(W / 2, rel=0.03)
+    assert f[2] == pytest.approx(W / 2, rel=0.01)
     # force vectors: the wall pushes up (+y) against gravity
     assert ev["samp_fv"][2, 1] > 0
 
@@ -208,7 +210,7 @@ def test_casadi_force_terms_gradient_matches_finite_differences():
     env = reference_env(SPEC, sb)
     b = ca.MX.sym("b", 12)
     params = MechanicsParams()
-    ft = casadi_force_terms(None, b, mode="tdcr", env=env, spec=SPEC, params=params,
+    ft = casadi_force_terms(None, b, mode="fjm", env=env, spec=SPEC, params=params,
                             stages=[6, 9, 12], bends_ref=sb)
     f = ca.Function("f", [b, ft.parameters], [ft.peak])
     g = ca.Function("g", [b, ft.parameters], [ca.gradient(ft.peak, b)])
@@ -218,11 +220,11 @@ def test_casadi_force_terms_gradient_matches_finite_differences():
     grad = np.asarray(g(x, pv)).ravel()
     assert np.isfinite(val) and val >= 0
     h = 1e-6
-    for i in (3, 7, 11):
+    for i in (0, 3, 5, 9):
         e = np.zeros(12)
         e[i] = h
         fd = (float(f(x + e, pv)) - float(f(x - e, pv))) / (2 * h)
-        assert grad[i] == pytest.approx(fd, rel=1e-3, abs=1e-6)
+        assert grad[i] == pytest.approx(fd, rel=1e-4, abs=1e-5)
 
 
 def test_fjm_friction_grows_with_bend_and_notably_above_10_deg():
@@ -233,7 +235,8 @@ def test_fjm_friction_grows_with_bend_and_notably_above_10_deg():
     assert f[0] < f[1] < f[2]
     # below 10 deg only the linear term; above it the eq. (1) offset adds on top
     assert f[1] == pytest.approx(10 * DEG, rel=1e-6)
-    extra = 500.0 * (fjm_passage(15 * DEG, outer, SPEC.fjm_polar, SPEC.cap_radius)
+    over = 10 * DEG + (5 * DEG - 0.5e-3)    # the C1 smooth max with 1e-3 rad
+    extra = 500.0 * (fjm_passage(over, outer, SPEC.fjm_polar, SPEC.cap_radius)
                      - fjm_passage(10 * DEG, outer, SPEC.fjm_polar, SPEC.cap_radius))
     assert f[2] == pytest.approx(15 * DEG + extra, rel=1e-6)
 

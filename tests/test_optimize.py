@@ -194,3 +194,104 @@ def test_strategy_order_is_cyclic():
     assert O.strategy_order("es3") == (3, 4, 1, 2)
     with pytest.raises(BadInputError):
         O.strategy_order("ES5")
+
+
+# --------------------------------------------------------------------------- plan files / CLI
+def _plan_cli(tmp_path, *extra):
+    from planner import cli
+    out = tmp_path / "plan.json"
+    code = cli.main(["plan", str(ROOT / "problems" / "c_gentle.toml"), "-o", str(out), *extra])
+    return code, out
+
+
+def test_plan_file_round_trips(tmp_path):
+    from hw.commands import schedule_from_json, schedule_to_json
+    from planner.planfile import read_plan, write_plan
+
+    code, out = _plan_cli(tmp_path, "--strategy", "ES2")
+    assert code == 0
+    plan = read_plan(out)
+    for key in ("cycles", "predicted", "schedule", "execution"):
+        assert key in plan
+    assert plan["predicted"]["mode"] == "fjm" and plan["strategy"] == "ES2"
+    assert all(c["fjm_order"] == [2, 3, 4, 1] for c in plan["cycles"])
+    joints = plan["path"]["joints"]
+    assert sum(c["segments"] for c in plan["cycles"]) == len(joints)
+    j = 0
+    for c in plan["cycles"]:
+        for k in range(c["segments"]):
+            assert joints[j + k]["bend_deg"] == pytest.approx(c["bend_deg"], abs=1e-6)
+        j += c["segments"]
+    sched = schedule_from_json(plan)
+    assert schedule_to_json(sched) == plan["schedule"]
+    out2 = tmp_path / "again.json"
+    write_plan(out2, plan)
+    assert read_plan(out2) == plan
+
+
+def test_plan_tendon_only_mode_has_no_fjm_commands(tmp_path):
+    from planner.planfile import read_plan
+
+    code, out = _plan_cli(tmp_path, "--mode", "tdcr")
+    assert code == 0
+    plan = read_plan(out)
+    assert plan["predicted"]["mode"] == "tdcr" and plan["mode"] == "tdcr"
+    assert not any(c["op"] in ("jam", "release", "fjm_extend") for c in plan["schedule"])
+    assert all(c["fjm_order"] == [] for c in plan["cycles"])
+
+
+def test_plan_rejects_a_bad_strategy_with_exit_2(tmp_path):
+    code, out = _plan_cli(tmp_path, "--strategy", "ES9")
+    assert code == 2 and not out.exists()
+
+
+def test_plan_file_validation_names_the_field(tmp_path):
+    import json
+
+    from planner.errors import PlanFileError
+    from planner.planfile import read_plan
+
+    code, out = _plan_cli(tmp_path, "--strategy", "ES1")
+    assert code == 0
+    plan = json.loads(out.read_text())
+    bad = json.loads(json.dumps(plan))
+    bad["cycles"][0]["bend_deg"] = 20.0
+    (tmp_path / "b1.json").write_text(json.dumps(bad))
+    with pytest.raises(PlanFileError, match=r"cycles\[0\]\.bend_deg"):
+        read_plan(tmp_path / "b1.json")
+    bad = json.loads(json.dumps(plan))
+    bad["schedule"][1]["op"] = "explode"
+    (tmp_path / "b2.json").write_text(json.dumps(bad))
+    with pytest.raises(PlanFileError, match=r"schedule\[1\]"):
+        read_plan(tmp_path / "b2.json")
+
+
+# --------------------------------------------------------------------------- force vs naive
+@pytest.mark.parametrize("name", ["s_sharp", "c_sharp"])
+def test_optimised_peak_force_not_above_the_naive_plan(name):
+    """The mechanics model's simulation (not the NLP's own model) of the optimised plan
+    against the naive plan (centre line, one segment per cycle, ES1)."""
+    prob = problem(name)
+    th, g, cyc, _ = O.naive_plan(prob)
+    naive = O.predict(prob, th, g, cyc, mode="fjm", strategy="ES1", record_rects=False)
+    res = O.choose_by_simulation(prob, optimised(name))
+    assert res.predicted is not None and naive is not None
+    independent_check(prob, res)
+    assert (res.predicted.metrics["peak_wall_force_n"]
+            <= naive.metrics["peak_wall_force_n"] + 1e-9)
+
+
+def test_trust_region_never_accepts_a_worse_true_merit():
+    """From the naive bends, one segment per cycle: the sequential loop's result has a
+    true (mechanics core) merit no worse than its start."""
+    prob = problem("s_sharp")
+    ref = prob.reference_bends()
+    nlp = O.ChainNLP(prob, len(ref))
+    if not nlp.force_model.sequential:
+        pytest.skip(f"mechanics force core unavailable: {nlp.force_model.fallback_reason}")
+    x0 = nlp.initial_x(ref)
+    P, *_ = nlp.regions.assign(nlp.samples_of(x0))
+    start = nlp._true_merit(x0, P, None)
+    rec = nlp.solve((1,) * len(ref), "ES1", ref)
+    assert rec.success
+    assert rec.objective <= start + 1e-9

@@ -215,6 +215,14 @@ def test_save_preview_is_atomic(tmp_path):
     with pytest.raises(ValueError):
         atomic_savefig(fig, tmp_path / "x.notaformat")
     assert list(tmp_path.iterdir()) == []
+    # a successful save has the mode a plain open() would give, not mkstemp's 0600
+    import os
+    import stat
+    out = atomic_savefig(fig, tmp_path / "ok.png", dpi=30)
+    mask = os.umask(0)
+    os.umask(mask)
+    assert stat.S_IMODE(out.stat().st_mode) == 0o666 & ~mask
+    assert [p.name for p in tmp_path.iterdir()] == ["ok.png"]
 
 
 def test_animation_frames_and_swept_area(tmp_path):
@@ -233,3 +241,29 @@ def test_animation_frames_and_swept_area(tmp_path):
     # ideal FTL along the planned path sweeps (almost) nothing outside the body
     lam = float(man.notes[0].split()[-1])
     assert 0.0 <= lam < 0.05
+
+
+def test_cost_curve_plot_and_summary_section(tmp_path):
+    """`jsnake bench all` plots every module's cost_curve() points and tabulates them."""
+    import types
+
+    from planner.commands.bench import _cost_curve_section
+    from planner.preview import build_cost_curve
+    pts = [{"length_mm": 15.0 * n, "cost": 0.01 * n ** 1.5, "lo": 0.009 * n ** 1.5,
+            "hi": 0.012 * n ** 1.5} for n in (12, 50, 100, 200)]
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        fig, man = build_cost_curve([{"series": "solve", **p} for p in pts])
+    [ax] = fig.axes
+    assert ax.get_yscale() == "log"            # 0.42 .. 28 s spans more than 30x
+    assert [t.get_text() for t in ax.get_legend().get_texts()] == ["solve"]
+    assert ax.get_xlabel() == "path length (mm)" and man.legends["cost:s"] == ("solve",)
+    mods = {"plan": types.SimpleNamespace(cost_curve=lambda: pts),
+            "hw": types.SimpleNamespace()}
+    lines = _cost_curve_section(mods, ["plan", "hw"], tmp_path)
+    assert (tmp_path / "cost_vs_length.png").stat().st_size > 5_000
+    assert "![cost against path length](cost_vs_length.png)" in lines
+    rows = [ln for ln in lines if ln.startswith("| plan |")]
+    assert len(rows) == 4 and rows[0].startswith("| plan | 180 | 0.416 s |")
+    assert _cost_curve_section({"hw": types.SimpleNamespace()}, ["hw"], tmp_path)[-2] == \
+        "No benchmark reported cost-against-length points."

@@ -434,3 +434,60 @@ def test_regression_2d_right_turn_lifted_out_of_plane():
     for q in p.primitives:
         if q.kind == "arc":
             assert q.center[2] == 0.0 and q.u[2] == 0.0 and q.v[2] == 0.0
+
+
+def test_regression_piece_kind_as_table_raised_typeerror():
+    """Bug (found by fuzzing): kind = {} raised TypeError "unhashable type: 'dict'"."""
+    for bad in ({}, [1]):
+        d = _base2d()
+        d["channel"][0]["pieces"][0]["kind"] = bad
+        with pytest.raises(ProblemFileError, match=r"'channel\[0\]\.pieces\[0\]\.kind' is"):
+            problem_from_dict(d)
+        d = _base2d(obstacle=[{"shape": bad}])
+        with pytest.raises(ProblemFileError, match=r"'obstacle\[0\]\.shape' is"):
+            problem_from_dict(d)
+
+
+def test_regression_huge_length_is_rejected_not_sampled():
+    """Bug (found by fuzzing): length_mm = 1e308 made the sampler allocate until OOM-killed."""
+    d = _base2d()
+    d["channel"][0]["pieces"][0]["length_mm"] = 1e308
+    with pytest.raises(ProblemFileError, match="up to 10000"):
+        problem_from_dict(d)
+
+
+_SHIPPED_DATA = [tomllib.loads(p.read_text()) for p in PROBLEMS]
+_VALUES = ["x", "", -1, 0, 0.5, -2.5, 1e12, True, [], [1], [1, 2], [1, 2, 3, 4], {},
+           {"a": 1}, [[1, 2]], [["a"]], 2, 3, "left", "arc", [0, 0, 0], [0, 0]]
+
+
+def _leaf_paths(d, path=()):
+    if isinstance(d, dict):
+        for k, v in d.items():
+            yield from _leaf_paths(v, path + (k,))
+    elif isinstance(d, list):
+        for i, v in enumerate(d):
+            yield from _leaf_paths(v, path + (i,))
+    if path:
+        yield path
+
+
+@settings(max_examples=150, deadline=None)
+@given(st.integers(0, 10 ** 6), st.integers(0, 10 ** 6), st.sampled_from(_VALUES + [None]))
+def test_any_single_corruption_gives_a_clear_error_or_a_problem(i, j, value):
+    """Never a traceback: corrupting (or deleting, None) one field of a shipped problem
+    either still loads or raises ProblemFileError with a one-line message."""
+    d = copy.deepcopy(_SHIPPED_DATA[i % len(_SHIPPED_DATA)])
+    paths = list(_leaf_paths(d))
+    path = paths[j % len(paths)]
+    node = d
+    for k in path[:-1]:
+        node = node[k]
+    if value is None and isinstance(node, dict):
+        del node[path[-1]]
+    else:
+        node[path[-1]] = copy.deepcopy(value)
+    try:
+        problem_from_dict(d, file="corrupt.toml", base_dir=ROOT / "problems")
+    except ProblemFileError as exc:
+        assert exc.message.startswith("corrupt.toml") and "\n" not in exc.message

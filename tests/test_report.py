@@ -130,7 +130,6 @@ def emulated(tmp_path_factory):
 
 def test_report_of_an_emulated_execution(emulated, tmp_path):
     from planner.commands.report import make_report
-    from planner.preview import build_report  # noqa: F401  (the builder under test)
     problem, plan, out, res, n = emulated
     assert res.status == "completed" and n > 50
     with warnings.catch_warnings():
@@ -152,10 +151,14 @@ def test_report_of_an_emulated_execution(emulated, tmp_path):
     for nm in names:
         for ph in ("phase1", "phase2", "phase3"):
             assert (pred[nm][ph] is None) == (measured[nm][ph] is None), (nm, ph)
-    # the readings are the emulator's, i.e. the predicted ring forces: same peak order
-    peak_pred = max(v for r in pred.values() for v in r.values() if v is not None)
-    peak_meas = max(v for r in measured.values() for v in r.values() if v is not None)
-    assert peak_meas == pytest.approx(peak_pred, rel=1.0, abs=2.0)
+    # a per-segment mean lies between 0 and the highest reading of that checkpoint
+    from planner.commands.report import read_journal
+    data = read_journal(out / "journal.jsonl")
+    for nm in names:
+        top = float(np.max(data.sensors[nm][1]))
+        for ph in ("phase1", "phase2", "phase3"):
+            v = measured[nm][ph]
+            assert v is None or 0.0 <= v <= top + 0.05, (nm, ph, v, top)
 
 
 def test_report_cli(emulated, tmp_path, capsys):

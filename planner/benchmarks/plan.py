@@ -144,8 +144,8 @@ def _solvers(progress):
     prob = load_problem(ROOT / "problems" / "c_gentle.toml")
     ref = prob.reference_bends()
     rows = []
-    for fm_name, fm in (("clearance", O.ClearanceForceModel()),
-                        ("mechanics", O.default_force_model(prob, "fjm"))):
+    for fm in (O.ClearanceForceModel(), O.default_force_model(prob, "fjm")):
+        fm_name = fm.name
         for solver in ("ipopt", "feasiblesqpmethod", "sqpmethod"):
             try:
                 nlp = O.ChainNLP(prob, len(ref), solver=solver, force_model=fm)
@@ -306,4 +306,17 @@ def summary_lines() -> list[str]:
                        f"{r['naive_dur']:.0f} s")
     for name, ts in _LAST.get("cli", []):
         out.append(f"- `jsnake plan {name}`: {_med(ts):.2f} s")
+    return out
+
+
+def cost_curve() -> list[dict]:
+    """Solve time against path length (the scaling rows) for ``bench/cost_vs_length.png``
+    (hook documented in planner/benchmarks/__init__.py; added by the preview engineer)."""
+    seg_mm = 15.0
+    out = []
+    for n, _nv, _ng, build, t, (lo, hi), _it, _st, _nc in _LAST.get("scaling", []):
+        out.append({"series": "plan: NLP solve", "length_mm": n * seg_mm, "cost": t,
+                    "lo": lo, "hi": hi, "cost_unit": "s"})
+        out.append({"series": "plan: NLP build", "length_mm": n * seg_mm, "cost": build,
+                    "cost_unit": "s"})
     return out

@@ -24,16 +24,23 @@ def register(sub) -> None:
                         "'mix=0.01' (kinds: drop corrupt duplicate reorder delay noise busy "
                         "reset disconnect)")
     p.add_argument("--seed", type=int, default=0, help="seed for boot ids (default 0)")
+    p.add_argument("--plan", metavar="PLAN", default=None,
+                   help="take the board's axis table from the robot of this plan file "
+                        "(default: the prototype's table, hw.commands.PROTOTYPE_AXES)")
     p.set_defaults(func=run)
 
 
 def run(args) -> int:
+    from hw.commands import PROTOTYPE_AXES
     from hw.emulator import Emulator, run_forever
     from hw.errors import HwError
 
+    from .execute import board_table_for_plan
+
+    table = board_table_for_plan(args.plan) if args.plan else PROTOTYPE_AXES
     try:
         emu = Emulator(args.port, time_scale=args.time_scale, faults=args.faults,
-                       seed=args.seed, control_fifo=True)
+                       seed=args.seed, control_fifo=True, table=table)
         print(f"jsnake emulate: board emulator (time scale {args.time_scale:g}) on the port "
               "below; Ctrl-C to stop.", file=sys.stderr, flush=True)
         run_forever(emu)

@@ -40,14 +40,41 @@ def register(sub) -> None:
     p.set_defaults(func=run)
 
 
-def read_schedule(path: str):
-    """The schedule of a plan file (the 'schedule' key) or of a bare command list."""
-    from hw.commands import schedule_from_json
-    from hw.errors import ScheduleError
+def board_table_for_plan(path: str):
+    """The emulated board's axis table for the robot a plan was compiled for
+    (``planner.schedule.board_table`` of the plan's ``robot``), or the prototype's
+    (``hw.commands.PROTOTYPE_AXES``) for a bare schedule or a plan without a robot."""
+    from hw.commands import PROTOTYPE_AXES
 
+    data = _load_json(path)
+    if not isinstance(data, dict) or not isinstance(data.get("robot"), dict):
+        return PROTOTYPE_AXES
+    from ..robot import RobotSpec
+    from ..schedule import board_table
+    return board_table(RobotSpec.from_mm_dict(data["robot"], file=path))
+
+
+def _planner_interlocks(path: str, schedule, table) -> None:
+    """For a plan with a ``robot``: the planner's per-cycle head-bend rule
+    (``planner.schedule.check_interlocks``) on top of the board's own interlocks,
+    before anything moves.  Raises BadInputError (exit 2)."""
+    data = _load_json(path)
+    if not isinstance(data, dict) or not isinstance(data.get("robot"), dict):
+        return
+    from ..errors import InterlockError
+    from ..robot import RobotSpec
+    from ..schedule import check_interlocks
+    spec = RobotSpec.from_mm_dict(data["robot"], file=path)
+    try:
+        check_interlocks(schedule, spec, table=table)
+    except InterlockError as exc:
+        raise BadInputError(f"plan file {path}: {exc.message}") from exc
+
+
+def _load_json(path: str):
     try:
         with open(path, encoding="utf-8") as f:
-            data = json.load(f)
+            return json.load(f)
     except FileNotFoundError as exc:
         raise PlanFileError(f"plan file {path} does not exist.") from exc
     except (OSError, UnicodeDecodeError) as exc:
@@ -55,6 +82,14 @@ def read_schedule(path: str):
     except json.JSONDecodeError as exc:
         raise PlanFileError(f"plan file {path} is not valid JSON (line {exc.lineno}, column "
                             f"{exc.colno}: {exc.msg}).") from exc
+
+
+def read_schedule(path: str):
+    """The schedule of a plan file (the 'schedule' key) or of a bare command list."""
+    from hw.commands import schedule_from_json
+    from hw.errors import ScheduleError
+
+    data = _load_json(path)
     try:
         return schedule_from_json(data)
     except ScheduleError as exc:
@@ -86,7 +121,7 @@ class _ProgressPrinter:
 def run(args) -> int:
     from hw.driver import Driver
     from hw.emulator import Emulator
-    from hw.errors import HwError
+    from hw.errors import HwError, InterlockViolation
 
     schedule = read_schedule(args.plan)
     if args.resume and not args.journal:
@@ -100,7 +135,8 @@ def run(args) -> int:
     emu = None
     try:
         if args.port is None:
-            emu = Emulator(time_scale=args.time_scale, faults=args.faults)
+            emu = Emulator(time_scale=args.time_scale, faults=args.faults,
+                           table=board_table_for_plan(args.plan))
             port = emu.start()
             print(f"jsnake execute: built-in emulator on {port} (time scale "
                   f"{args.time_scale:g})", file=sys.stderr)
@@ -112,6 +148,7 @@ def run(args) -> int:
         drv = Driver(port, window=args.window)
         ident = drv.open()
         print(f"jsnake execute: {ident.describe()}", file=sys.stderr)
+        _planner_interlocks(args.plan, schedule, drv.table)
         printer = None if args.quiet else _ProgressPrinter()
         try:
             res = drv.execute(schedule, journal_path=args.journal, resume=args.resume,
@@ -119,6 +156,11 @@ def run(args) -> int:
                               progress=printer)
         finally:
             drv.close()
+    except InterlockViolation as exc:
+        hint = ("" if emu is not None else
+                "  If the board is `jsnake emulate`, start it with `--plan PLAN` so that its "
+                "axis table matches the robot the plan was compiled for.")
+        raise BadInputError(exc.message + hint) from exc
     except HwError as exc:
         if exc.exit_code == 2:
             raise BadInputError(exc.message) from exc

@@ -160,13 +160,36 @@ class _Rec:
     passing: np.ndarray
 
 
-def measured_force_table(data: JournalData, problem, *, tip_offset_m: float = 0.0,
+def slot_route_positions(plan: dict | None, problem) -> np.ndarray | None:
+    """Route arc length (m) of the plan's joint points (entry first): S[m] is where the
+    tip is with m slots deployed (segments plus the rolling-cap gaps), or None."""
+    pts = np.asarray(((plan or {}).get("path") or {}).get("points_mm") or [], dtype=float)
+    if pts.ndim != 2 or len(pts) < 2:
+        return None
+    seg = np.linalg.norm(np.diff(units.mm_to_m(pts), axis=0), axis=1)
+    return np.concatenate([[0.0], np.cumsum(seg)])
+
+
+def tip_route_position(base_mm, problem, slot_s: np.ndarray | None = None):
+    """The tip's route position (m) with the base at ``base_mm``: m = base / L slots
+    deployed (planner.schedule: base = m L), mapped through the plan's slot positions
+    ``slot_s`` (so the joint gaps count) or m L without a plan."""
+    m = np.asarray(base_mm, dtype=float) / units.m_to_mm(problem.robot.segment_length)
+    if slot_s is None:
+        return m * problem.robot.segment_length
+    k = np.arange(len(slot_s))
+    return np.interp(m, k, slot_s, right=None) + np.where(
+        m > k[-1], (m - k[-1]) * problem.robot.segment_length, 0.0)
+
+
+def measured_force_table(data: JournalData, problem, *, slot_s: np.ndarray | None = None,
                          nt_threshold_mn: float = 1.0) -> dict:
     """The paper's Table II from the journal's sensor traces (mN; None = no pass).
 
     Each reading is attributed to the segment whose body span covers the ring centre at
-    that moment: with the base at ``b`` (m) the tip is at route position
-    ``b + tip_offset_m`` and segment k (0 = head) spans (tip - (k+1) L, tip - k L]; so
+    that moment: with the base at ``b`` there are m = b / L slots deployed and segment k
+    (0 = head) spans the route from slot position m - k - 1 to m - k (through the
+    plan's joint points ``slot_s`` when given, see :func:`tip_route_position`); so
     the head starts passing a ring exactly when the tip reaches it, which is where the
     paper's phases II and III start (its "--" cells: the middle ring is not passed in
     phase I, the top ring only in phase III).
@@ -189,9 +212,12 @@ def measured_force_table(data: JournalData, problem, *, tip_offset_m: float = 0.
     if len(times) == 0:
         return {}
     sorted_s = sorted(ring_s)
+    Lmm = units.m_to_mm(L)
     for q, t in enumerate(times):
         dt = (times[q + 1] - t) if q + 1 < len(times) else (t - times[q - 1] if q else 1.0)
-        tip = float(units.mm_to_m(np.interp(t, bt, bv) if len(bt) else 0.0)) + tip_offset_m
+        b = float(np.interp(t, bt, bv)) if len(bt) else 0.0
+        ends = tip_route_position(b - Lmm * np.arange(n_seg + 1), problem, slot_s)
+        tip = float(ends[0])
         phase = 1 + sum(1 for s in sorted_s[1:3] if tip >= s)
         force = np.zeros((len(names), n_seg))
         passing = np.zeros((len(names), n_seg), dtype=bool)
@@ -201,8 +227,8 @@ def measured_force_table(data: JournalData, problem, *, tip_offset_m: float = 0.
             ts, fs = data.sensors[nm]
             f = float(np.interp(t, ts, fs)) if len(ts) else 0.0
             for seg in range(n_seg):
-                hi_s, lo_s = tip - seg * L, tip - (seg + 1) * L
-                if lo_s < ring_s[k] <= hi_s + 1e-9:
+                hi_s, lo_s = ends[seg], ends[seg + 1]
+                if b - Lmm * (seg + 1) > -Lmm and lo_s < ring_s[k] <= hi_s + 1e-9:
                     passing[k, seg] = True
             if passing[k].any():
                 force[k, passing[k]] = units.mn_to_n(f)
@@ -257,8 +283,10 @@ def make_report(journal, output, *, plan_path=None, problem_path=None, plan=None
                 + [float(data.base[0][-1]) if len(data.base[0]) else 0.0])
     if problem is not None and len(data.base[0]):
         bt, bv = data.base
-        phases = phase_spans(bt, units.mm_to_m(bv), [c.s for c in problem.checkpoints], t_end)
-        measured = measured_force_table(data, problem)
+        slot_s = slot_route_positions(plan, problem)
+        phases = phase_spans(bt, tip_route_position(bv, problem, slot_s),
+                             [c.s for c in problem.checkpoints], t_end)
+        measured = measured_force_table(data, problem, slot_s=slot_s)
         mode = "fjm"
         if plan is not None:
             preds = plan_predictions(plan)
@@ -273,8 +301,12 @@ def make_report(journal, output, *, plan_path=None, problem_path=None, plan=None
     name = (plan or {}).get("problem", {}).get("name") if plan else None
     ttl = title or (f"Execution report: {name or Path(journal).name} — {data.status}, "
                     f"{data.n_done} commands done")
+    note = None
+    if problem is not None and not problem.checkpoints:
+        note = f"problem '{problem.name}' has no checkpoints (force-sensor rings)"
     manifest = save_report(traces, output, tables=tables, phases=phases,
                            events=[(t, f"cycle {c}") for t, c in data.cycles], title=ttl,
+                           motion=data.base, note=note,
                            time_label="time (s)" + (" (board time)" if data.time_scale
                                                     else ""))
     return manifest, measured, notes

@@ -44,6 +44,9 @@ def register(sub) -> None:
     p.add_argument("--params", default=None,
                    help="mechanics parameter file (default: the packaged calibrated one)")
     p.add_argument("--json", action="store_true", help="print JSON (mN, DESIGN.md shape)")
+    p.add_argument("--engine", choices=("quasistatic", "mujoco"), default="quasistatic",
+                   help="quasistatic: the mechanics model (default); mujoco: replay in the "
+                        "MuJoCo twin (planner/twin.py, needs the 'twin' extra), same table")
     p.set_defaults(func=run)
 
 
@@ -103,6 +106,8 @@ def _load_input(path: str):
 
 def run(args) -> int:
     from ..mechanics import load_params, simulate, strategy_order
+    if getattr(args, "engine", "quasistatic") == "mujoco":
+        from ..twin import simulate  # same call shape and result fields (twin.TwinResult)
     from ..schedule import Cycle
     problem, bends, dirs, cycles, kind = _load_input(args.file)
     params = load_params(args.params)
@@ -144,6 +149,9 @@ def run(args) -> int:
               f"{units.m_to_mm(m['tip_error_m']):.2f} mm; peak wall force "
               f"{units.n_to_mn(m['peak_wall_force_n']):.0f} mN")
     if pred.status != "ok":
+        if pred.diagnostics.get("error"):      # the MuJoCo twin: unstable / stalled
+            print(f"jsnake simulate: {pred.diagnostics['error']}", file=sys.stderr)
+            return 1
         print(f"jsnake simulate: warning: {pred.diagnostics.get('unconverged_states')} "
               "states did not reach equilibrium", file=sys.stderr)
         return 1

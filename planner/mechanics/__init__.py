@@ -180,6 +180,8 @@ def simulate(problem, bends, directions=None, cycles=None, mode: str = "fjm",
         first = cycles[0].fjm_order[0]
         strategy = f"ES{first}"
     sim = FtlSimulator(spec, env, sb, cycles, mode, params, record_rects=record_rects)
+    if getattr(problem, "paper", None):
+        sim.tube_extra = params.paper_rig_clearance
     recs = sim.run()
     names = [r.name for r in env.rings]
     table = _metrics.force_table(names, recs, params.nt_threshold, n_phases=max(3, len(names)))

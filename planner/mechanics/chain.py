@@ -24,7 +24,8 @@ Energy (all terms SI; sources in docs/mechanics.md):
 * walls: ``1/2 k_c w sp(g)^2`` per body sample and wall side, ``g`` the penetration of
   the 15 mm body into the tube of the assigned centreline piece (lateral offset, fixed
   piece per solve), ``sp`` a C1 positive part (exactly zero out of contact); checkpoint
-  rings are flush parts of the wall (their force is read from the wall contacts);
+  rings: one more sample per segment at the ring's axial position (``ring_t``), against
+  the ring's inner radius;
 * dead loads: ``-(F_i . C_i + m_i phi_i)`` (friction of FJMs in their channels, as a force
   at the joint contact point C_i plus a couple on segment i), ``-F_s . x_s`` at the body
   samples (wall friction of the sliding body, lagged), gravity ``-W . c_i``.
@@ -77,6 +78,8 @@ class Layout:
                 ("target", 1), ("Ks", 1), ("base", 3), ("s_first", 1), ("seg_on", n),
                 ("samp_a", 2 * ns), ("samp_n", 2 * ns), ("samp_R", ns), ("samp_w", ns),
                 ("samp_F", 2 * ns),
+                ("ring_t", n), ("ring_c", 2 * n), ("ring_n", 2 * n), ("ring_R", n),
+                ("ring_w", n),
  ("load_F", 2 * n), ("load_m", n),
                 ("weight", 2)]
 
@@ -99,8 +102,7 @@ class ChainModel:
     ----------
     spec : RobotSpec (segment_length L, radius R, cap_radius r, tendon_polar alpha).
     n : number of joint slots (inactive ones are masked by ``seg_on`` = 0).
-    n_rims : unused (kept for a stable signature): the checkpoint rings are flush parts
-        of the tube wall; their force is read from the wall contacts (planner.mechanics.ftl).
+    n_rims : unused (kept for a stable signature): every segment has one ring sample.
     k_contact : N/m penalty stiffness; eps : m smoothing of the penalty.
     """
 
@@ -199,6 +201,22 @@ class ChainModel:
                 fr = kc * w * spr * smooth_pos_d(gr, eps)
                 samp_f.append(fl + fr)
                 samp_fv.append((fr - fl) * nr)
+        # checkpoint rings: one extra sample per segment at the axial position ``ring_t``
+        # of the ring it is passing (re-assigned between solves), against the ring's
+        # inner radius: the ring may be narrower than the tube (the paper's test rig)
+        ring_f = []
+        for i in range(n):
+            tdir = tvec(phi_list[i])
+            x = pm_list[i] + (P["ring_t"][i] * L) * tdir
+            c = P["ring_c"][2 * i: 2 * i + 2]
+            nr = P["ring_n"][2 * i: 2 * i + 2]
+            y = ca.dot(nr, x - c)
+            gl = y + R - P["ring_R"][i]
+            gr = -y + R - P["ring_R"][i]
+            w = P["ring_w"][i] * P["seg_on"][i]
+            spl, spr = smooth_pos(gl, eps), smooth_pos(gr, eps)
+            E += 0.5 * kc * w * (spl ** 2 + spr ** 2)
+            ring_f.append(kc * w * (spl * smooth_pos_d(gl, eps) + spr * smooth_pos_d(gr, eps)))
         # dead loads and gravity
         for i in range(n):
             F = P["load_F"][2 * i: 2 * i + 2]
@@ -212,6 +230,7 @@ class ChainModel:
             "phi": ca.vertcat(*phi_list),
             "samp_f": ca.vertcat(*samp_f),
             "samp_fv": ca.horzcat(*samp_fv).T,
+            "ring_f": ca.vertcat(*ring_f),
         }
         return E, cons, out
 
@@ -222,6 +241,7 @@ class ChainModel:
         p[self.sl["K"]] = 1.0
         p[self.sl["sigma"]] = 1.0
         p[self.sl["samp_R"]] = 1.0
+        p[self.sl["ring_R"]] = 1.0
         return p
 
     def _numeric(self):
@@ -250,6 +270,16 @@ class ChainModel:
                 break
             if not np.all(np.isfinite(dz)):
                 break
+            n = self.n
+            if float(r[:n] @ dz[:n]) > 0:
+                # uphill in energy (negative curvature, e.g. gravity on rolling caps):
+                # shift the joint block until it is positive definite
+                Jq = 0.5 * (J[:n, :n] + J[:n, :n].T)
+                lam_min = float(np.linalg.eigvalsh(Jq)[0])
+                scale = max(float(np.trace(Jq)) / n, 1e-12)
+                Jr = J.copy()
+                Jr[:n, :n] += (max(-lam_min, 0.0) + 1e-3 * scale) * np.eye(n)
+                dz = np.linalg.solve(Jr, -r)
             big = np.max(np.abs(dz[: self.n]))
             if big > 0.087:             # at most 5 deg per joint per step
                 dz *= 0.087 / big

@@ -84,12 +84,16 @@ def fjm_friction(spec, params, bend, azimuth_rel):
     """Sliding friction (N) of one FJM through one joint passage of bend ``bend`` (rad,
     >= 0), the FJM channel at ``azimuth_rel`` = channel azimuth - bend direction (rad).
 
-    ``f_base + f_theta * bend + f_off * sp(l(bend) - l(10 deg))``: grows with the bend and,
-    beyond the gentle 10 deg bend, with the excess passage length of eq. (1) (the paper's
-    "increased offset introduces additional friction", Sec. V-B)."""
-    lb = fjm_passage(bend, azimuth_rel, spec.fjm_polar, spec.cap_radius)
+    ``f_base + f_theta * bend + f_off * (l(theta') - l(10 deg))``, ``theta' = 10 deg +
+    sp(bend - 10 deg)``: grows with the bend and, beyond the gentle 10 deg bend, with the
+    growth of the passage length of eq. (1) (the paper's "increased offset introduces
+    additional friction", Sec. V-B)."""
+    # bends beyond 10 deg only: theta' = 10 deg + sp(theta - 10 deg); the passage length of
+    # eq. (1) grows monotonically there for every FJM channel (inner and outer side)
+    over = _GENTLE + smooth_pos(np.asarray(bend, float) - _GENTLE, 1e-3)
+    lb = fjm_passage(over, azimuth_rel, spec.fjm_polar, spec.cap_radius)
     l10 = fjm_passage(_GENTLE, azimuth_rel, spec.fjm_polar, spec.cap_radius)
-    excess = smooth_pos(lb - l10, params.offset_smoothing)
+    excess = np.maximum(lb - l10, 0.0)
     return (params.fjm_friction_base + params.fjm_friction_per_rad * bend
             + params.fjm_offset_friction * excess)
 
@@ -113,6 +117,8 @@ class FtlSimulator:
         self.ell = 0.0
         self.z_by_body = {}     # body joint id -> angle (warm start)
         self.wall_friction = False
+        self._ring_of = np.full(self.N, -1)
+        self.tube_extra = 0.0   # m added to the tube radius (paper rig: rings narrowest)
         self.fn_by_body = {}    # body segment id -> last sample contact forces (N)
         self.phi_by_body = {}   # body segment id -> last heading (rad)
         self.T = 0.0
@@ -221,9 +227,37 @@ class FtlSimulator:
         s[: mj * S] = s_a
         w = np.zeros(nS)
         w[: mj * S] = ok
+        # rings: the segment passing a ring gets a sample at the ring's axial position;
+        # tube samples inside a ring's thickness are covered by it
+        rt = np.zeros(self.N)
+        rc = np.zeros((self.N, 2))
+        rn = np.zeros((self.N, 2))
+        rR = np.ones(self.N)
+        rw = np.zeros(self.N)
+        rk = np.full(self.N, -1)
+        tube_extra = self.tube_extra
+        for k, ring in enumerate(self.rings):
+            inside = np.abs(s - ring.s) < 0.5 * ring.thickness + 5e-4
+            w[inside] = 0.0
+            for i in range(mj):
+                along = float((ring.centre - pm[i]) @ tdir[i]) / self.L
+                if -1e-9 <= along <= 1.0 + 1e-9 or (
+                        along > 1.0 and i == mj - 1 and along * self.L < self.L + 1e-9):
+                    rt[i] = min(max(along, 0.0), 1.0)
+                    rc[i] = ring.centre
+                    rn[i] = np.array([-ring.axis[1], ring.axis[0]])
+                    rR[i] = ring.inner_radius
+                    rw[i] = 1.0
+                    rk[i] = k
+        P[sl["ring_t"]] = rt
+        P[sl["ring_c"]] = rc.ravel()
+        P[sl["ring_n"]] = rn.ravel()
+        P[sl["ring_R"]] = rR
+        P[sl["ring_w"]] = rw
+        self._ring_of = rk
         P[sl["samp_a"]] = env.pts[idx].ravel()
         P[sl["samp_n"]] = env.nrm[idx].ravel()
-        P[sl["samp_R"]] = env.rad[idx]
+        P[sl["samp_R"]] = env.rad[idx] + tube_extra
         P[sl["samp_w"]] = w
         return idx, s
 
@@ -257,10 +291,14 @@ class FtlSimulator:
                     self.phi_by_body[mj - 1 - i] = float(ev["phi"][i, 0])
                 P[self.sl["samp_F"]] = self._wall_friction_loads(P, mj)
                 z, res = self.model.solve(z, P)
-            idx, _s = self._assign(P, z, mj)
+            P2 = P.copy()
+            ring_of = self._ring_of
+            idx, _s = self._assign(P2, z, mj)
             moved = np.abs(self.env.s[idx] - self.env.s[idx_prev])
-            if np.all(moved < 1.5e-3):
+            if np.all(moved < 1.5e-3) and np.array_equal(ring_of, self._ring_of):
+                self._ring_of = ring_of      # keep the assignment the solve used
                 break
+            P = P2
             idx_prev = idx
         self.max_residual = max(self.max_residual, res)
         if res > 1e-6:
@@ -294,21 +332,16 @@ class FtlSimulator:
             u = P[self.sl["s_first"]][0] / self.L + np.arange(mj)
             sg = ((u[:, None] + np.asarray(SAMPLE_T)[None, :]) * self.L).ravel()
             s_samp = self.env.assign(X, s_guess=sg, window=0.008)[1].reshape(mj, S)
-            delta = self.L / max(1, int(self.params.substeps_per_segment))
+            rf = ev["ring_f"].ravel()[:mj]
             for k, ring in enumerate(self.rings):
-                # a flush ring of thickness w reads the wall contacts inside it; averaged
-                # over a sub-step of travel delta (anti-aliasing: hat kernel of width delta
-                # and weight w / delta, docs/mechanics.md "Checkpoint forces")
-                ker = np.clip(1.0 - np.abs(s_samp - ring.s) / delta, 0.0, None) * (
-                    ring.thickness / delta)
-                fk = (samp_f * ker).sum(1)
+                fk = np.where(self._ring_of[:mj] == k, rf, 0.0)
                 for i in range(mj):
                     b = mj - 1 - i
                     if b < N:
                         ring_force[k, b] = fk[i]
                         passing[k, b] = (s_samp[i, 0] - 0.5 * ring.thickness <= ring.s
                                          <= s_samp[i, -1] + 0.5 * ring.thickness)
-            samp = samp_f.ravel()
+            samp = np.concatenate([samp_f.ravel(), rf])
             wall = float(samp.sum())
             peak = float(samp.max(initial=0.0))
             tip_s = float(s_samp[-1, -1])
@@ -467,7 +500,8 @@ class FtlSimulator:
         self.steer_k = k
         self.steer_target = (1.0 - e) * target
         self.tendon_sigma = 1.0 if target >= 0 else -1.0
-        self.steer_on = True
+        # a straight head needs no tendon: both slack (keeps mirrored channels symmetric)
+        self.steer_on = abs(target) > 1e-12
         self.solve_state("steer", self.params.steer_time)
 
     def _jam(self, f, ci):

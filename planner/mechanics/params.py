@@ -18,7 +18,7 @@ PARAMS_FORMAT = "jsnake-mechanics-params/1"
 
 #: Parameters ``jsnake calibrate`` fits (the uncertain ones, docs/mechanics.md).
 FITTED = ("k_body", "k_jammed", "fjm_friction_per_rad", "fjm_offset_friction",
-          "steer_error", "tendon_coupling")
+          "steer_error", "tendon_coupling", "paper_rig_clearance")
 
 
 @dataclass(frozen=True)
@@ -40,6 +40,9 @@ class MechanicsParams:
         (achieved = (1 - e) * commanded).  Fitted.
     tendon_coupling : fraction of the tendon moment that acts on the non-head joints the
         tendon passes (1 = ideal tendon through every joint, 0 = head only).  Fitted.
+    paper_rig_clearance : m, radial width the pathway of the paper's test rig has beyond
+        its 20 mm checkpoint rings (problems with a ``[paper]`` table only; 0 = a 20 mm tube
+        with flush rings).  The paper gives no drawing: fitted.
     mu_wall : Coulomb friction coefficient body-wall while the body advances (printed
         plastic on plastic ~0.3, assumed; lagged dead loads).
     k_steer : N m/rad, stiffness of the position-controlled tendon drive at the steered
@@ -64,6 +67,7 @@ class MechanicsParams:
     offset_smoothing: float = 2e-5
     steer_error: float = 0.1
     tendon_coupling: float = 0.05
+    paper_rig_clearance: float = 0.0
     mu_wall: float = 0.3
     k_steer: float = 1.0
     k_contact: float = 4000.0

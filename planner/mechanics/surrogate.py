@@ -111,7 +111,8 @@ def casadi_force_terms(problem, signed_bends, mode: str = "fjm",
     sl = model.sl
     stages = list(stages) if stages is not None else list(range(1, N + 1))
     S = len(SAMPLE_T)
-    n_assign = len(stages) * (S * N * 6)
+    per_stage = S * N * 6 + N * 7
+    n_assign = len(stages) * per_stage
     Pa = ca.MX.sym("wall_assignment", n_assign)
     e = params.steer_error
     nf = spec.fjm_count
@@ -145,10 +146,11 @@ def casadi_force_terms(problem, signed_bends, mode: str = "fjm",
                 for az in spec.fjm_azimuths:
                     # the last FJM extension of the stage: friction through every joint
                     # (twist 0 for the inner side of a left bend; smooth in b via cos)
-                    lb = _passage(bend, az, spec.fjm_polar, spec.cap_radius)
+                    over = _GENTLE + _sp(bend - _GENTLE, 1e-3)
+                    lb = _passage(over, az, spec.fjm_polar, spec.cap_radius)
                     l10 = _passage(_GENTLE, az, spec.fjm_polar, spec.cap_radius)
                     f = (params.fjm_friction_base + params.fjm_friction_per_rad * bend
-                         + params.fjm_offset_friction * _sp(lb - l10, params.offset_smoothing))
+                         + params.fjm_offset_friction * (lb - l10))
                     fr = fr + f / nf
                     mi = mi - rho_m * math.cos(az) * f / nf
                 Fx.append(fr * ca.cos(phi[i]))
@@ -168,7 +170,8 @@ def casadi_force_terms(problem, signed_bends, mode: str = "fjm",
         sig = ca.if_else(b[m - 1] >= 0, 1, -1) if mode == "tdcr" else 1.0
         na = S * N * 6
         samp = Pa[off: off + na]
-        off += na
+        ring = Pa[off + na: off + per_stage]
+        off += per_stage
         parts = {
             "K": K, "Q": Q, "tc": tc, "sigma": sig, "steer": steer, "h": ca.DM(h),
             "target": target, "Ks": params.k_steer, "base": ca.DM(base[sl["base"]]),
@@ -176,6 +179,8 @@ def casadi_force_terms(problem, signed_bends, mode: str = "fjm",
             "samp_a": samp[0: 2 * S * N], "samp_n": samp[2 * S * N: 4 * S * N],
             "samp_R": samp[4 * S * N: 5 * S * N], "samp_w": samp[5 * S * N: 6 * S * N],
             "samp_F": ca.DM.zeros(2 * S * N),
+            "ring_t": ring[0:N], "ring_c": ring[N:3 * N], "ring_n": ring[3 * N:5 * N],
+            "ring_R": ring[5 * N:6 * N], "ring_w": ring[6 * N:7 * N],
             "load_F": loadF, "load_m": ca.vertcat(*mom),
             "weight": ca.DM(base[sl["weight"]]),
         }
@@ -186,7 +191,7 @@ def casadi_force_terms(problem, signed_bends, mode: str = "fjm",
         z = rf(z0, pvec)
         rep = model.report(z, pvec)
         out = dict(zip(model.report_names, rep, strict=True))
-        forces = out["samp_f"]
+        forces = ca.vertcat(out["samp_f"], out["ring_f"])
         stage_peaks.append(_pnorm(forces, 4, temperature))
         means.append(ca.sum1(forces) / max(m, 1))
         frics.append(ftot)
@@ -195,8 +200,10 @@ def casadi_force_terms(problem, signed_bends, mode: str = "fjm",
     mean = ca.sum1(ca.vertcat(*means)) / len(stages)
     fric = ca.sum1(ca.vertcat(*frics))
 
+    extra = params.paper_rig_clearance if getattr(problem, "paper", None) else 0.0
+
     def assign_fn(bv):
-        return _assign_values(model, env, spec, stages, bv, mode, params)
+        return _assign_values(model, env, spec, stages, bv, extra)
 
     if bends_ref is None:
         try:
@@ -220,8 +227,8 @@ def _rootfinder(model):
     return rf
 
 
-def _assign_values(model, env, spec, stages, bends, mode, params):
-    """Numeric wall-piece / rim assignment for every stage from bends (n,) rad."""
+def _assign_values(model, env, spec, stages, bends, tube_extra=0.0):
+    """Numeric wall-piece and ring assignment for every stage from bends (n,) rad."""
     N = model.n
     S = len(SAMPLE_T)
     L = spec.segment_length
@@ -240,6 +247,16 @@ def _assign_values(model, env, spec, stages, bends, mode, params):
         X = (pm[:, None, :] + np.asarray(SAMPLE_T)[None, :, None] * L * tdir[:, None, :])
         idx, s, _lat, ok = env.assign(X.reshape(-1, 2))
         w = ok.astype(float) * np.repeat(on, S)
-        out += [env.pts[idx].ravel(), env.nrm[idx].ravel(), env.rad[idx], w]
-    del mode, params
+        rt, rc, rn = np.zeros(N), np.zeros((N, 2)), np.zeros((N, 2))
+        rR, rw = np.ones(N), np.zeros(N)
+        for ring in env.rings:
+            w[np.abs(s - ring.s) < 0.5 * ring.thickness + 5e-4] = 0.0
+            for i in range(m):
+                along = float((ring.centre - pm[i]) @ tdir[i]) / L
+                if -1e-9 <= along <= 1 + 1e-9:
+                    rt[i], rc[i] = min(max(along, 0.0), 1.0), ring.centre
+                    rn[i] = (-ring.axis[1], ring.axis[0])
+                    rR[i], rw[i] = ring.inner_radius, 1.0
+        out += [env.pts[idx].ravel(), env.nrm[idx].ravel(), env.rad[idx] + tube_extra, w,
+                rt, rc.ravel(), rn.ravel(), rR, rw]
     return np.concatenate(out)

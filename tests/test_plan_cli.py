@@ -1,0 +1,95 @@
+"""``jsnake plan``: the plan file, exit codes, diagnoses on purpose-built bad problems."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from planner import geometry, kinematics
+from planner.cli import main
+from planner.planfile import read_plan
+from planner.problem import load_problem
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def test_plan_writes_a_valid_plan_file(tmp_path, capsys):
+    out = tmp_path / "plan.json"
+    rc = main(["plan", str(ROOT / "problems" / "s_sharp.toml"), "-o", str(out), "--seed", "3",
+               "--planner", "EST", "--time-limit", "20"])
+    assert rc == 0
+    cap = capsys.readouterr()
+    assert "wrote" in cap.out and "min clearance" in cap.out
+    assert "[plan] searching with EST, seed 3" in cap.err
+    plan = read_plan(out)
+    assert plan["solver"]["search"]["planner"] == "EST"
+    assert plan["solver"]["search"]["seed"] == 3
+    # the file alone reproduces a valid path: FK from the joints, geometry on the points
+    problem = load_problem(ROOT / "problems" / "s_sharp.toml")
+    assert plan["problem"]["sha256"] == problem.sha256
+    b = np.radians([j["bend_deg"] for j in plan["path"]["joints"]])
+    g = np.radians([j["twist_deg"] for j in plan["path"]["joints"]])
+    assert b.max() <= problem.bend_limit + 1e-9
+    fk = kinematics.forward_kinematics(problem.robot, b, g, problem.entry.position,
+                                       problem.entry.rotation)
+    np.testing.assert_allclose(fk.points * 1000, plan["path"]["points_mm"], atol=1e-5)
+    clr = geometry.segment_clearance(problem, fk.poles[:, 0], fk.poles[:, 1],
+                                     problem.robot.radius)
+    assert clr.min() >= problem.margin
+    assert abs(plan["path"]["min_clearance_mm"] - clr.min() * 1000) < 0.05
+    assert np.linalg.norm(fk.tip - problem.goal.position) <= problem.goal.tolerance
+
+
+@pytest.mark.parametrize("name, text", [
+    ("infeasible_narrow", "the channel narrows to 14.0 mm"),
+    ("infeasible_turn", "deg per joint even on the widest line the channel allows, above the "
+                        "10 deg limit"),
+    ("infeasible_goal", "the goal lies 3.00 mm from obstacle 'post'"),
+    ("infeasible_entry", "the entry is blocked"),
+    ("infeasible_long", "the route is 300 mm long"),
+])
+def test_infeasible_problems_exit_2_with_the_diagnosis(tmp_path, capsys, name, text):
+    out = tmp_path / "plan.json"
+    rc = main(["plan", str(ROOT / "problems" / "bad" / f"{name}.toml"), "-o", str(out)])
+    assert rc == 2
+    err = capsys.readouterr().err
+    assert "infeasible for this robot, so no search was run" in err
+    assert text in err
+    assert "Traceback" not in err
+    assert not out.exists()
+    assert os.listdir(tmp_path) == []
+
+
+def test_malformed_problem_exits_2(tmp_path, capsys):
+    rc = main(["plan", str(ROOT / "problems" / "bad" / "unknown_key.toml"), "-o",
+               str(tmp_path / "p.json")])
+    assert rc == 2
+    assert "unknown field" in capsys.readouterr().err
+
+
+def test_bad_time_limit_exits_2(tmp_path, capsys):
+    rc = main(["plan", str(ROOT / "problems" / "c_gentle.toml"), "-o", str(tmp_path / "p.json"),
+               "--time-limit", "0"])
+    assert rc == 2
+    assert "--time-limit must be a positive number" in capsys.readouterr().err
+
+
+def test_same_seed_same_plan_across_processes(tmp_path):
+    """Two separate `jsnake plan` processes with the same seed write the same path."""
+    paths = []
+    for i in range(2):
+        out = tmp_path / f"p{i}.json"
+        r = subprocess.run([sys.executable, "-m", "planner.cli", "plan",
+                            str(ROOT / "problems" / "c_gentle.toml"), "-o", str(out),
+                            "--seed", "11"], capture_output=True, text=True, cwd=ROOT,
+                           timeout=120)
+        assert r.returncode == 0, r.stderr
+        assert "nanobind" not in r.stderr            # no leaked OMPL objects at exit
+        paths.append(json.loads(out.read_text())["path"])
+    assert paths[0] == paths[1]

@@ -542,7 +542,8 @@ class _Execution:
             now = time.monotonic()
             # resend timed-out commands (in id order: the board accepts ids in order)
             for slot in self.inflight.values():
-                if not slot.acked and now >= slot.resend_t:
+                # never faster than every 5 ms per command (no resend storms on NAK gap)
+                if not slot.acked and now >= slot.resend_t and now - slot.sent_t >= 0.005:
                     self._transmit(slot, resend=True)
             # status doubles as heartbeat and as the completion report
             if now - last_status_req >= d.heartbeat_s:
@@ -567,8 +568,8 @@ class _Execution:
                     f"the board on {d.port} has been silent for {d.link_timeout_s:g} s: link "
                     "lost.  Its watchdog has stopped the motors and jammed every FJM.  Check "
                     "the cable/power, then continue with --resume.")
-            wait = min([s.resend_t for s in self.inflight.values() if not s.acked]
-                       + [last_status_req + d.heartbeat_s]) - time.monotonic()
+            wait = min([max(s.resend_t, s.sent_t + 0.005) for s in self.inflight.values()
+                        if not s.acked] + [last_status_req + d.heartbeat_s]) - time.monotonic()
             for pkt in d._poll(max(0.0, min(wait, 0.02))):
                 action = self._on_packet(pkt, status_seq)
                 if action is not None:
@@ -599,7 +600,7 @@ class _Execution:
         if not slot.first_t:
             slot.first_t = now
         slot.resend_t = now + min(self.d.resend_max_s,
-                                  self.d.resend_s * (2 ** (slot.attempts - 1)))
+                                  self.d.resend_s * (2 ** min(slot.attempts - 1, 16)))
 
     def _mark_done_upto(self, last_done_id: int) -> None:
         for cid in list(self.inflight):

@@ -323,6 +323,7 @@ class Emulator:
         queue_len, executing (cmd_id or None)."""
         with self._lock:
             now = time.monotonic()
+            self._watchdog(now)      # the board's timer does not wait for this thread
             pos = self._positions_now(now)
             return {
                 "positions": dict(pos),
@@ -765,7 +766,7 @@ class Emulator:
             self._nak(pkt.seq, bad[0], cmd_id, bad[1], now)
             return
         self._planned = apply_command(self._planned, cmd, self.table)
-        self._queue.append((cmd_id, tag, cmd))
+        self._queue.append((cmd_id, tag, cmd, now))
         self._next_id += 1
         self._ack(pkt.seq, P.ACK_OK, cmd_id, now)
 
@@ -841,24 +842,12 @@ class Emulator:
 
     def _service(self, now: float) -> None:
         self._flush_held(now)
-        # vacuum switching
-        for k in self._jammed:
-            if self._jammed[k] != self._vac_target[k] and now >= self._vac_done[k]:
-                self._jammed[k] = self._vac_target[k]
-        # watchdog
-        if self._armed and now - self._last_rx > self.watchdog_s:
-            self._armed = False
-            moving = self._moving(now)
-            self._freeze(now, "aborted")
-            self._jam_all(now, "watchdog")
-            self._fault = P.FAULT_CODES["watchdog"]
-            self._planned = self._machine_state()
-            self.watchdog_trips.append({"last_rx": self._last_rx, "trip": now,
-                                        "was_moving": moving})
+        self._vac_update(now)
+        self._watchdog(now)
         # reset fault
         if self._reset_mid_move is not None and now >= self._reset_mid_move:
             self.faults.counts["reset"] += 1
-            self._do_reset(now)
+            self._do_reset(self._reset_mid_move)
             return
         if self.faults.pending() and not self._pending_reset_on_move and \
                 self._reset_mid_move is None:
@@ -869,20 +858,51 @@ class Emulator:
                     self._do_reset(now)
                     return
                 self._pending_reset_on_move = True
-        # execution
+        self._exec_loop(now)
+
+    def _vac_update(self, now: float) -> None:
+        for k in self._jammed:
+            if self._jammed[k] != self._vac_target[k] and now >= self._vac_done[k]:
+                self._jammed[k] = self._vac_target[k]
+
+    def _watchdog(self, now: float) -> None:
+        """Trip at exactly last_rx + watchdog_s (a hardware timer), even if this thread
+        runs late: commands due before that instant complete first."""
+        if not self._armed or now - self._last_rx <= self.watchdog_s:
+            return
+        t = self._last_rx + self.watchdog_s
+        self._vac_update(t)
+        self._exec_loop(t)
+        self._armed = False
+        moving = self._moving(t)
+        self._freeze(t, "aborted")
+        self._jam_all(t, "watchdog")
+        self._fault = P.FAULT_CODES["watchdog"]
+        self._planned = self._machine_state()
+        self.watchdog_trips.append({"last_rx": self._last_rx, "trip": t, "noticed": now,
+                                    "was_moving": moving})
+
+    def _exec_loop(self, now: float) -> None:
+        """Finish and start queued commands up to time ``now``, each at its exact time."""
+        t_free = -float("inf")
         for _ in range(64):          # several instantaneous commands per tick
             e = self._exec
             if e is not None:
                 if now < e.t_end:
                     break
-                self._finish(e, now)
+                self._finish(e, e.t_end)
+                t_free = e.t_end
                 continue
             if not self._queue or self._fault:
                 break
-            if any(self._jammed[k] != self._vac_target[k] for k in self._jammed):
+            switching = [self._vac_done[k] for k in self._jammed
+                         if self._jammed[k] != self._vac_target[k]]
+            t_vac = max(switching, default=-float("inf"))
+            if t_vac > now:
                 break                 # wait for vacuum switching to finish
-            cmd_id, tag, cmd = self._queue.popleft()
-            self._start(cmd_id, tag, cmd, now)
+            self._vac_update(max(t_vac, t_free))
+            cmd_id, tag, cmd, t_enq = self._queue.popleft()
+            self._start(cmd_id, tag, cmd, max(t_enq, t_free, t_vac))
             if self._reset_mid_move is not None:
                 break
 

@@ -35,7 +35,7 @@ BOUNDS = {
     "fjm_offset_friction": (1.0, 2e4),
     "steer_error": (1e-3, 0.2),
     "tendon_coupling": (1e-3, 1.0),
-    "paper_rig_clearance": (0.0, 0.006),
+    "paper_rig_clearance": (1e-4, 0.006),
 }
 
 

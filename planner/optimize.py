@@ -86,6 +86,8 @@ STRATEGIES: tuple[str, ...] = ("ES1", "ES2", "ES3", "ES4")
 #: deviates from its sampled clearance by <= 5^2/(8 * 57) = 0.055 mm, covered by
 #: ``clearance_slack`` (0.1 mm); the independent check afterwards is exact.
 SAMPLE_T: tuple[float, ...] = (1.0 / 3.0, 2.0 / 3.0, 1.0)
+#: The NLP puts the tip within this fraction of the goal tolerance.
+TIP_FRACTION = 0.8
 #: NLP length unit, m (positions inside the NLP are in mm).
 _S = 1e-3
 _INF = float("inf")
@@ -844,7 +846,8 @@ class ChainNLP:
         lbg[self.ig["part"]] = lp
         ubg[self.ig["part"]] = up
         lbg[self.ig["tip"]] = -_INF
-        ubg[self.ig["tip"]] = (0.999 * self.problem.goal.tolerance / _S) ** 2
+        # 80 % of the tolerance: room for execution error at the goal
+        ubg[self.ig["tip"]] = (TIP_FRACTION * self.problem.goal.tolerance / _S) ** 2
         lbg[self.ig["epi"]] = -_INF
         ubg[self.ig["epi"]] = 0.0
         return lbx, ubx, lbg, ubg
@@ -1371,7 +1374,8 @@ def predict(problem, bends, directions, cycles, *, mode: str = "fjm", strategy: 
 
 def choose_by_simulation(problem, result: OptimizeResult, strategies=None, *,
                          weights: Weights | None = None, progress=None,
-                         shortlist: int = 2) -> OptimizeResult:
+                         shortlist: int = 2, include_reference: bool = True
+                         ) -> OptimizeResult:
     """Make the discrete choices with the full mechanics simulation.
 
     The CasADi force core jams every FJM at the planned bends, so it can neither
@@ -1380,7 +1384,10 @@ def choose_by_simulation(problem, result: OptimizeResult, strategies=None, *,
     candidates (``shortlist``: the chosen one and the runner-up partition) are
     simulated with ES1 and scored like the NLP (``peak + 0.5 mean`` in mN plus the
     time term); the winner's FJM orders ES1..ES4 are then enumerated exactly (4
-    candidates).  Returns ``result`` with the winning bends, cycles, ``strategy``
+    candidates).  With ``include_reference`` the naive plan (the designed centre line,
+    one segment per cycle) competes too when it is valid, so the result is never
+    worse than it under the full model.  Returns ``result`` with the winning bends,
+    cycles, ``strategy``
     and ``predicted`` (with lambda_FTL); ``solver["strategies"]`` and
     ``solver["shortlist"]`` list the simulated candidates (mN, s).  Tendon-only
     results and problems the simulator cannot model (3D) are returned unchanged.
@@ -1399,33 +1406,49 @@ def choose_by_simulation(problem, result: OptimizeResult, strategies=None, *,
         return w.peak * peak + w.mean * mean + w.time * dur, peak, mean, dur
 
     cands = [(result.partition, result.signed_bends if problem.dim == 2 else
-              result.bend_vectors)] + list(result.alternatives)[: max(0, shortlist - 1)]
+              result.bend_vectors, "nlp")]
+    cands += [(p_, b_, "nlp") for p_, b_ in list(result.alternatives)[: max(0, shortlist - 1)]]
+    if include_reference:
+        # the designed centre line, one segment per cycle (the naive plan) when it is a
+        # valid plan for this problem: the choice is then never worse than it under
+        # the full model (reported as source "reference" when it wins)
+        try:
+            ref = np.asarray(problem.reference_bends(), float)
+            nb0 = cands[0][1]
+            if ref.shape == np.shape(nb0) and not verify_plan(problem, ref)["violations"]:
+                cands.append((tuple([1] * ref.shape[0]), ref, "reference"))
+        except Exception:  # noqa: BLE001 - no reference: nothing to add
+            pass
     short = []
     best = None
-    for part, nb in cands:
+    s0 = strategies[0]
+    for part, nb, source in cands:
         th, g = split_bends(nb, problem.dim)
-        order = strategy_order("ES1", nf) if fjm else ()
+        order = strategy_order(s0, nf) if fjm else ()
         cycles = cycles_from_bends(nb, part, problem.dim, order)
         t0 = time.perf_counter()
-        pred = predict(problem, th, g, cycles, mode=result.mode, strategy="ES1",
+        pred = predict(problem, th, g, cycles, mode=result.mode, strategy=s0,
                        record_rects=False)
         if pred is None:
             return result
         sc, peak, mean, dur = score(pred, part)
-        short.append({"partition": list(part), "peak_mN": peak, "mean_mN": mean,
-                      "duration_s": dur, "score": sc, "time_s": time.perf_counter() - t0})
+        short.append({"partition": list(part), "source": source, "peak_mN": peak,
+                      "mean_mN": mean, "duration_s": dur, "score": sc,
+                      "time_s": time.perf_counter() - t0})
         if progress:
-            progress(f"simulated {len(part)} cycles {list(part)}: peak {peak:.1f} mN, "
+            progress(f"simulated {source} {len(part)} cycles {list(part)}: peak {peak:.1f} mN, "
                      f"mean {mean:.1f} mN")
         if best is None or sc < best[0] - 1e-9:
-            best = (sc, part, nb, th, g, "ES1", cycles)
+            best = (sc, part, nb, th, g, s0, cycles)
+            chosen_source = source
     table = []
     if fjm:
         _, part, nb, th, g, _s, _c = best
         for s_ in strategies:
-            if s_ == "ES1":
-                row = next(r for r in short if r["partition"] == list(part))
-                table.append({"strategy": "ES1", "peak_mN": row["peak_mN"],
+            if s_ == s0:
+                row = next(r for r in short if r["partition"] == list(part)
+                           and r["source"] == chosen_source)
+                table.append({"strategy": s0, "peak_mN": row["peak_mN"],
                               "mean_mN": row["mean_mN"], "time_s": row["time_s"]})
                 continue
             order = strategy_order(s_, nf)
@@ -1445,6 +1468,7 @@ def choose_by_simulation(problem, result: OptimizeResult, strategies=None, *,
     solver = dict(result.solver)
     solver["strategies"] = table
     solver["shortlist"] = short
+    solver["chosen_source"] = chosen_source
     obj = dict(result.objective)
     obj["duration_s"] = estimate_duration(problem.robot, part, mode=result.mode)
     check = verify_plan(problem, nb)

@@ -35,7 +35,7 @@ from .errors import PlanFileError
 FORMAT = "jsnake-plan/1"
 
 __all__ = ["FORMAT", "write_plan", "read_plan", "validate_plan", "plan_from_search",
-           "plan_add_optimized", "validate_stage_sections"]
+           "plan_add_optimized", "plan_add_schedule", "validate_stage_sections"]
 
 
 def _json_default(o):
@@ -305,18 +305,40 @@ def plan_add_optimized(plan: dict, problem, result, *, schedule=None, duration_s
         pred["tendon_only"] = dict(tendon_only.to_json())
     plan["predicted"] = pred
     if schedule is not None:
-        from hw.commands import schedule_to_json
-        plan["schedule"] = schedule_to_json(schedule)
-        n_sw = sum(1 for c in plan["schedule"] if c["op"] in ("jam", "release"))
-        plan["execution"] = {"duration_s": round(float(duration_s or 0.0), 6),
-                             "commands": len(schedule), "cycles": len(result.cycles),
-                             "jam_switches": n_sw}
-    sol = {k: v for k, v in result.solver.items() if k != "candidates"}
-    sol["candidates"] = [
-        {k: (list(v) if isinstance(v, tuple) else v) for k, v in c.items()}
-        for c in result.solver.get("candidates", [])]
+        plan_add_schedule(plan, schedule, duration_s)
+    sol = _finite({k: v for k, v in result.solver.items()})
     sol["partition"] = [int(k) for k in result.partition]
     plan.setdefault("solver", {})["optimize"] = sol
+    return plan
+
+
+def _finite(o):
+    """JSON-safe copy: tuples -> lists, numpy -> Python, NaN/inf -> None."""
+    import numpy as np
+
+    if isinstance(o, dict):
+        return {str(k): _finite(v) for k, v in o.items()}
+    if isinstance(o, (list, tuple)):
+        return [_finite(v) for v in o]
+    if isinstance(o, np.ndarray):
+        return _finite(o.tolist())
+    if isinstance(o, np.generic):
+        o = o.item()
+    if isinstance(o, float) and not math.isfinite(o):
+        return None
+    return o
+
+
+def plan_add_schedule(plan: dict, schedule, duration_s: float) -> dict:
+    """Add a compiled schedule (list of :mod:`hw.commands`) and its ``execution``
+    summary (duration s, commands, cycles, jam switches) to ``plan``; returns ``plan``."""
+    from hw.commands import schedule_to_json
+
+    plan["schedule"] = schedule_to_json(schedule)
+    n_sw = sum(1 for c in plan["schedule"] if c["op"] in ("jam", "release"))
+    plan["execution"] = {"duration_s": round(float(duration_s or 0.0), 6),
+                         "commands": len(schedule), "cycles": len(plan.get("cycles") or []),
+                         "jam_switches": n_sw}
     return plan
 
 

@@ -893,7 +893,7 @@ def build_preview(plan: Mapping, problem, *, compare: Mapping[str, Mapping] | No
         ax_f = fig.add_subplot(gs[1, 1:])
     elif dim == 2:
         fig = _new_figure(15.0, 9.0)
-        left = float(np.clip(1.5 / max(aspect, 1e-3), 0.7, 1.6))
+        left = float(np.clip(1.3 / max(aspect, 1e-3), 0.33, 1.6))
         gs = fig.add_gridspec(3, 2, width_ratios=[left, 1.0], height_ratios=[1.0, 1.1, 1.05])
         ws_axes = [fig.add_subplot(gs[:, 0])]
     else:
@@ -1306,7 +1306,8 @@ def build_cost_curve(points: Sequence[Mapping], *, title: str = "cost against pa
     points: dicts with ``series`` (str), ``length_mm`` (path length, mm; or ``n_slots``),
     ``cost`` (median), optional ``lo`` / ``hi`` (spread, drawn as error bars) and
     ``cost_unit`` (default "s").  Series with several cost units get one panel per unit.
-    The y axis is logarithmic when a panel's costs span more than 30x.
+    The y axis is logarithmic when a panel's costs span more than 30x, the x axis when
+    the lengths span more than 10x (log-log: the slope is the scaling exponent).
     """
     pts = [dict(p) for p in points if isinstance(p.get("cost"), (int, float))]
     units_ = []
@@ -1338,6 +1339,9 @@ def build_cost_curve(points: Sequence[Mapping], *, title: str = "cost against pa
         ys = [float(p["cost"]) for p in mine if float(p["cost"]) > 0]
         if ys and max(ys) / min(ys) > 30:
             ax.set_yscale("log")
+        xs = [float(p[xkey]) for p in mine if float(p[xkey]) > 0]
+        if xs and max(xs) / min(xs) > 10:  # log-log: the slope is the scaling exponent
+            ax.set_xscale("log")
         ax.set_xlabel("path length (mm)" if xkey == "length_mm" else "path slots")
         ax.set_ylabel(f"cost ({u})")
         ax.grid(True, alpha=0.3)

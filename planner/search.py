@@ -8,63 +8,96 @@ A path for an FTL robot is the shape the body takes when its tip reaches the goa
 (radius = body radius) clear of every wall by ``problem.margin``, and the tip (distal pole
 of the last slot) within ``goal.tolerance`` of the goal.  Because the body follows the
 tip, every intermediate FTL shape is a prefix of this one, so the final shape being
-collision-free is what makes the whole insertion collision-free.
+collision-free makes the whole insertion collision-free.
 
-Formulation (and why; numbers measured on this 2-core VM, ``/tmp`` experiments and
-``jsnake bench search`` -> ``bench/search.md``)
------------------------------------------------------------------------------------
+Formulation
+-----------
 *Control-based planning with the exact chain as the propagator* (``ompl.control``):
 
 * state = pose of the last placed slot in a ``RealVectorStateSpace``: distal pole
-  position, segment axis ``e3`` (and, in 3D, ``e1``; rolling caps add no twist, so the
-  frame is carried exactly) scaled by the segment length so that 15 deg of heading counts
-  like 3.9 mm in OMPL's distance, and the slot count ``k`` (scaled to 1 mm per slot)
-  so a branch can never use more slots than the robot has;
-* control = the bend of the next joint: the signed bend in ``[-limit, limit]`` in 2D,
-  ``(theta / limit in [0, 1], gamma in [-pi, pi])`` in 3D; a control applied for ``d``
-  steps (``d`` = 1..4) places ``d`` slots at the same bend (an arc of the chain);
+  position, segment axis ``e3`` (and, in 3D, ``e1``: rolling caps add no twist, so the
+  frame is carried exactly) scaled by the segment length (15 deg of heading counts like
+  3.9 mm in OMPL's distance), and the slot count ``k`` (1 mm per slot) so no branch uses
+  more slots than the robot has;
+* control ``u`` in [-1, 1] (2D) or [-1, 1]^2 (3D): a deviation ``2 lim u^3`` (per
+  component) from a *pure-pursuit* bend that points the next segment at the route point
+  one segment ahead of the nearest route point, clipped to the bend limit (the disc
+  ``|b| <= lim`` in 3D).  ``u = 0`` follows the route; ``|u| = 1`` reaches any bend, so
+  obstacles and chambers can still be explored.  A control is applied for 1..8
+  consecutive joints (``MAX_CONTROL_STEPS``);
 * the propagator is the rolling-cap recurrence of :func:`planner.kinematics.
   forward_kinematics` (``P_{k+1} = D_k + gap(theta) n``, ``D_{k+1} = P_{k+1} + L e3'``);
-  it checks the new segment's capsule against a clearance field and writes NaN into the
-  result when the segment hits a wall (the validity checker rejects NaN states; OMPL
-  checks only step states, not chords, so the check must live in the propagator).
+  it checks the new segment's capsule and writes NaN into the result when it is closer
+  than the margin to a wall (OMPL checks only step states, not chords, so the check must
+  live in the propagator).  The path's bends are recovered by replaying its controls.
 
-So every tree edge is a piece of a physically realisable chain: bends are within the limit
-*by construction*, not after a discretisation that can break them.  The alternative --
-a curvature-bounded Dubins / VanaOwen path with ``R = L / theta_max`` discretised into
-segments afterwards -- cannot represent the paper's channels, whose designed bends are
-*exactly* at the limit (C-sharp: 8 joints x 15 deg in a tube that leaves 1.6 mm of
-slack per side after the margin): the notes measured 15.1-15.2 deg per joint on
-discretised Vana/VanaOwen paths at ``R = L/theta``, so ``R`` must be inflated (~60 mm),
-and the discretised chain's rolling-cap gaps (0.79 mm per 15 deg joint) shift the tip
-by several mm, which the goal tolerance (2 mm) does not absorb.  The control formulation
-also reports the bends the optimiser starts from directly.
+So every tree edge is a piece of a physically realisable chain: bends are within the
+limit *by construction*, not after a discretisation that can break them.  The
+alternative -- a curvature-bounded Dubins / VanaOwen path with ``R = L / theta_max``,
+discretised into segments afterwards -- cannot represent the paper's channels, whose
+designed bends sit *at* the limit (C-sharp: 8 joints x 15 deg in a tube that leaves
+2.0 mm of slack per side after the margin): the OMPL notes measured 15.1-15.2 deg per
+joint on discretised Vana/VanaOwen paths at ``R = L / theta``, so ``R`` must be inflated
+(~60 mm), and the chain's rolling-cap gaps (0.79 mm per 15 deg joint, 11 joints) shift
+the tip by several mm, more than the 2 mm goal tolerance.
 
 *Coarse goal + exact refinement.*  OMPL's goal region is the tip within
-``max(3 tol, 6 mm)`` of the goal (an exact solution of that region, never an
-approximate one).  A bounded Levenberg-Marquardt refinement then moves the bends
-(clipped to the limit) to put the tip within ``0.5 tol`` and pushes every axis sample
-towards ``CENTRE_CLEARANCE`` of clearance (so where the channel is narrow the body is
-pulled to the middle); finally :func:`verify_path` checks the result *exactly* with
-:mod:`planner.kinematics` and :mod:`planner.geometry`.  If the check fails the search
-continues (same tree) until the time limit; a path that fails the check is never
-returned as exact.  Measured on a synthetic C channel at the 15 deg limit (12 slots,
-2 mm slack; 10 seeds, 5 s cap; oc.RRT): a 2 mm OMPL goal solved 10/10 with median
-0.30 s (max 3.5 s); goal bias 0.2 -> 0.11 s (max 2.2 s); a 6 mm coarse goal -> 0.031 s
-(max 0.10 s).  KPIECE1 with the 6 mm goal: 10/10, 0.83 s; EST: 10/10, 0.031 s (max 0.44 s).
-Without the ``k`` scaling (1 unit per slot dominating the distance) RRT needed 0.56 s.
+``max(3 tol, 6 mm)`` of the goal (an exact solution of that region, never an approximate
+one).  A bounded Levenberg-Marquardt refinement then moves the bends (kept within the
+limit) to put the tip within ``0.5 tol`` and pushes every axis sample towards
+``CENTRE_CLEARANCE`` of clearance beyond the margin (squared deficits, so the worst
+samples dominate: where the channel is narrow the body is pulled to the middle); a step
+is accepted only if the exact clearance does not go below the margin.  Finally
+:func:`verify_path` checks the result *exactly* with :mod:`planner.kinematics` and
+:mod:`planner.geometry`.  If the check fails the search continues (same tree); a path
+that fails the check is never returned as exact.  After ``RESTART_PROPAGATIONS``
+propagations without a verified path the tree is restarted (budget doubling); the budget
+counts propagations, not seconds, so a seed reproduces the run on a loaded machine.
 
-*Clearance field.*  :func:`planner.geometry.signed_distance` costs ~75 us per call
-(16 points), too slow for a propagator called 10^4-10^5 times, so :class:`ClearanceField`
-samples it on a grid (0.5 mm in 2D, 1 mm in 3D) *lazily* in blocks around what the tree
-visits, and interpolates (bi/trilinear).  The propagator subtracts ``FIELD_SAFETY`` for the
-interpolation error; the exact check afterwards uses the geometry module itself.
+Measurements that chose this (2-core shared VM, load 2-6, so +-50 %; medians over the
+seeds; full numbers per planner in ``bench/search.md``, from ``jsnake bench search``):
+
+* synthetic C channel at the 15 deg limit, 12 slots, 2 mm slack, oc.RRT, control = bend
+  (no guide), steps 1..4: a 2 mm OMPL goal solved 10/10 in 0.30 s (max 3.5 s); goal bias
+  0.2: 0.11 s (max 2.2 s); a 6 mm coarse goal + refinement: 0.031 s (max 0.10 s);
+  KPIECE1 0.83 s, EST 0.031 s (max 0.44 s).  Scaling the slot count to 1 mm instead of
+  1 unit in the state took RRT from 0.56 s to 0.30 s (2 mm goal).
+* gastric_3d (25 slots, 3D lumen into a chamber), RRT: unguided 1/3 solved within 10 s
+  (steps 1..4, no restarts); pure-pursuit guide: 6/6, median 0.69 s; guide + 1..8 steps
+  + restarts: median 0.64-0.89 s (299 propagations) against 1.5 s (7586) with 1..4 steps;
+  guided vs unguided (both 1..8 steps + restarts): 0.84 s vs 3.5 s (max 8.7 s),
+  405 vs 8686 propagations.  In 2D the guide matters less: c_sharp 0.079 vs 0.092 s,
+  s_gentle 0.098 vs 0.152 s (18 vs 60 and 21 vs 336 propagations).
+* refinement, minimum clearance beyond the body on c_sharp (the paper's designed chain
+  keeps 1.6 mm, i.e. 1.1 mm beyond the 0.5 mm margin): linear deficits 1.0-2.0 mm
+  (median 1.5, 8 seeds); squared deficits 1.1-2.0 mm (median 1.7).  Beyond the margin,
+  EST, 20 seeds: plain clipping to the bend limit left the worst seed at 0.29 mm (bends
+  stuck at the limit); with an active set (bends at the limit whose descent points
+  outwards are held) the worst seed keeps 1.20 mm.  gastric_3d, 8 seeds: 0.23 -> 0.58 mm.
+* planners (``bench/search.md``, 20 seeds): RRT, KPIECE1 and EST all solve the 2D
+  problems 20/20 in 40-130 ms; in 3D EST is fastest (gastric 0.41 s, borescope 0.53 s
+  median, against RRT 0.64 / 0.82 s and KPIECE1 2.4 s / 0.66 s, 19/20 on gastric), so
+  EST is the default.
+
+*Clearance field.*  :func:`planner.geometry.signed_distance` costs ~75 us per call of 16
+points in 2D and ~0.5 ms in 3D (24 tube pieces), too slow for a propagator called 10^3-
+10^5 times, so :class:`ClearanceField` samples it on a grid (0.5 mm in 2D, 1.5 mm in 3D)
+*lazily*, in blocks around what the tree visits, and interpolates (bi/trilinear).
+Interpolation over-estimates the signed distance near union seams of the tube pieces
+(measured worst near walls: 0.03 mm in 2D, 0.49 mm in 3D), so where the interpolated
+value is within ``FIELD_BAND_*`` of the threshold the propagator asks the geometry module
+itself; the exact check afterwards uses the geometry module only.
 
 Determinism: OMPL can be seeded only once per process (``ou.RNG.setSeed`` before any
 sampling).  :func:`find_path` therefore runs each search in a forked child process
-(``isolate=True``, the default on Linux), seeded there with ``seed``; the parent never
-touches an OMPL random number generator, so ``seed`` reproduces the search in any
-process, and no OMPL object outlives the child (no nanobind leak reports).
+(``isolate=True``, the default where ``os.fork`` exists), seeded there with ``seed``; the
+parent never touches an OMPL random number generator, so ``seed`` reproduces the search
+in any process, and no OMPL object outlives the child (no nanobind leak reports).  The
+parent calls ``gc.freeze()`` before forking (and the child disables its collector), so the
+child does not copy the parent's pages: on s_gentle the forked run went from 102 to 66 ms
+wall (in-process 52 ms).
+PRM/PRMstar (deadlock with Python goals), FMT (ignores time limits) and the geometric
+planners are not offered: this is a control problem.
 """
 
 from __future__ import annotations
@@ -82,7 +115,7 @@ from .errors import InfeasibleProblemError
 
 #: Planners selectable by name (ompl.control).  SST/PDST have no constructor in 2.0.1.
 PLANNERS = ("RRT", "KPIECE1", "EST")
-DEFAULT_PLANNER = "RRT"
+DEFAULT_PLANNER = "EST"
 DEFAULT_TIME_LIMIT = 10.0
 #: extra clearance required in the search beyond the margin (axis sampling error), m
 FIELD_SAFETY = 5e-5
@@ -200,6 +233,8 @@ class ClearanceField:
         self.done = np.zeros(self.nblocks, dtype=bool)
         self.evaluated = 0
         self._bits = np.array(np.meshgrid(*[[0, 1]] * d, indexing="ij")).reshape(d, -1).T
+        self._offs = np.array(np.meshgrid(*[np.arange(self.block)] * d, indexing="ij")).reshape(
+            d, -1).T
         self._strides = np.array(self.values.strides, dtype=np.int64) // self.values.itemsize
         self._coff = self._bits @ self._strides
         self._vflat = self.values.reshape(-1)
@@ -218,9 +253,7 @@ class ClearanceField:
         if len(b) == 0:
             return
         B = self.block
-        offs = np.array(np.meshgrid(*[np.arange(B)] * self.dim, indexing="ij")).reshape(
-            self.dim, -1).T
-        nodes = (b[:, None, :] * B + offs[None, :, :]).reshape(-1, self.dim)
+        nodes = (b[:, None, :] * B + self._offs[None, :, :]).reshape(-1, self.dim)
         keep = np.all(nodes < np.array(self.shape), axis=1)
         nodes = nodes[keep]
         xyz = self.lo[None, :] + nodes * self.h
@@ -564,12 +597,19 @@ def _refine(problem, field_, x0, *, max_iter: int = 20, deadline: float = math.i
         sc = np.where(nrm > lim, lim / np.maximum(nrm, 1e-300), 1.0)
         return (b * sc[:, None]).reshape(-1)
 
+    if two_d:
+        from .kinematics import planar_forward_kinematics
+
+        d0 = problem.entry.direction
+        h0 = math.atan2(float(d0[1]), float(d0[0]))
+        xy0 = problem.entry.position[:2]
+
     def residuals(X):                     # X (B, dim) -> (B, m)
         if two_d:
-            th, g = _signed_to_polar(X)
+            fk = planar_forward_kinematics(spec, X, entry_xy=xy0, entry_heading=h0)
         else:
             th, g = _vec_to_polar(X.reshape(len(X), -1, 2))
-        fk = chain_from_bends(problem, th, g)
+            fk = chain_from_bends(problem, th, g)
         tip = (fk.tip - goal[None, :]) / (0.1 * tol)
         c = (field_(_axis_samples(fk.poles, REFINE_SAMPLES)) - need).reshape(len(X), -1)
         deficit = (np.maximum(0.0, CENTRE_CLEARANCE - c) / 1e-3) ** 2
@@ -606,8 +646,22 @@ def _refine(problem, field_, x0, *, max_iter: int = 20, deadline: float = math.i
         g = J.T @ r
         A = J.T @ J
         improved = False
+        # active set: bends at the limit whose descent direction points outwards stay put
+        # (2D box; in 3D the radial projection handles the disc)
+        free = np.ones(len(x), dtype=bool)
+        if two_d:
+            free = ~((np.abs(x) >= lim * (1 - 1e-7)) & (np.sign(-g) == np.sign(x)))
+        else:
+            b = x.reshape(-1, 2)
+            gb = g.reshape(-1, 2)
+            out_ = (np.hypot(b[:, 0], b[:, 1]) >= lim * (1 - 1e-7)) & (
+                (b * -gb).sum(axis=1) > 0)
+            free = ~np.repeat(out_, 2)
+        Af = A[np.ix_(free, free)]
         for _ in range(6):
-            step = np.linalg.solve(A + lam * (np.diag(np.diag(A)) + 1e-9 * np.eye(len(x))), -g)
+            step = np.zeros(len(x))
+            step[free] = np.linalg.solve(
+                Af + lam * (np.diag(np.diag(Af)) + 1e-9 * np.eye(int(free.sum()))), -g[free])
             xn = project(x + step)
             rn = residuals(xn[None])[0]
             cn = float(rn @ rn)
@@ -1015,11 +1069,20 @@ def _ompl_search(problem, planner: str, seed: int, time_limit: float, refine: bo
 
 def _run_isolated(fn, *args):
     """Run ``fn(*args)`` in a forked child; return its (picklable) result or raise."""
+    import gc
+
     r, w = os.pipe()
-    pid = os.fork()
+    pid = -1
+    gc.freeze()              # the child's collector must not touch (copy) the parent's pages
+    try:
+        pid = os.fork()
+    finally:
+        if pid != 0:
+            gc.unfreeze()
     if pid == 0:                                        # child
         code = 0
         try:
+            gc.disable()
             os.close(r)
             try:
                 payload = ("ok", fn(*args))
@@ -1035,9 +1098,14 @@ def _run_isolated(fn, *args):
     os.close(w)
     with os.fdopen(r, "rb") as fh:
         data = fh.read()
-    os.waitpid(pid, 0)
+    _, status = os.waitpid(pid, 0)
     if not data:
-        raise RuntimeError("the search child process died without a result")
+        from .errors import SearchFailedError
+
+        how = (f"signal {os.WTERMSIG(status)}" if os.WIFSIGNALED(status)
+               else f"exit code {os.WEXITSTATUS(status)}")
+        raise SearchFailedError(f"the OMPL search process died without a result ({how}); "
+                                "set JSNAKE_DEBUG=1 and rerun with isolate=False to see why.")
     kind, value = pickle.loads(data)
     if kind == "err":
         raise value

@@ -152,7 +152,8 @@ class TwinSettings:
     armature : added rotational inertia of every hinge, kg m^2.
     segment_mass : kg (mass scaling: quasi-static results do not depend on it).
     damping_ratio : joint damping as a fraction of critical (per current stiffness).
-    contact_timeconst, contact_dampratio : MuJoCo solref of every contact.
+    contact_timeconst, contact_dampratio, contact_solimp : MuJoCo solref / solimp of every
+        contact (MuJoCo impedance: dmin dmax width).
     base_kp : base slide position gain, N/m; base_force : its force limit, N (a stalled
         base is reported, not hidden).
     steer_rate : 1/s, convergence rate of the tendon-tension controller; tendon_max : N,
@@ -176,6 +177,7 @@ class TwinSettings:
     damping_ratio: float = 1.0
     contact_timeconst: float = 0.004
     contact_dampratio: float = 1.0
+    contact_solimp: str = "0.95 0.99 0.0005"
     base_kp: float = 2.0e4
     base_force: float = 20.0
     steer_rate: float = 25.0
@@ -287,7 +289,7 @@ def build_mjcf(problem, *, params: TwinParams | None = None,
     Returns a :class:`TwinLayout` (MJCF text + names).  Raises BadInputError for
     3D problems (not supported by this version of the twin).
     """
-    params = params or TwinParams()
+    params = params or params_from_mechanics()
     st = settings or TwinSettings()
     if getattr(problem, "dim", 2) != 2:
         raise BadInputError(
@@ -307,6 +309,10 @@ def build_mjcf(problem, *, params: TwinParams | None = None,
 
     geoms = []
     ring_geoms = [[] for _ in problem.checkpoints]
+    # the paper's rig: the pathway is wider than its 20 mm rings (the quasi-static model's
+    # fitted paper_rig_clearance, problems with a [paper] table only)
+    extra = float(getattr(params.mech, "paper_rig_clearance", 0.0) or 0.0) \
+        if getattr(problem, "paper", None) else 0.0
     # rings: two boxes each (2D), at the ring's inner radius, thickness along its axis
     ring_spans = []                 # (centre, axis, half-thickness, lateral reach, coaxial)
     coaxial = []
@@ -319,17 +325,21 @@ def build_mjcf(problem, *, params: TwinParams | None = None,
         # a ring coaxial with its tube (same inner radius) becomes the tube's own wall
         # chords inside its thickness (no steps); any other ring is two straight boxes
         rad_here = _tube_radius_at(problem, c)
-        co = rad_here is not None and abs(rad_here - cp.inner_radius) < 2e-4
+        co = rad_here is not None and abs(rad_here + extra - cp.inner_radius) < 2e-4
         coaxial.append(co)
-        ring_spans.append((c, ax, h, float(cp.inner_radius) + 3.0 * th, co))
+        ring_spans.append((c, ax, h, float(cp.inner_radius) + extra + 3.0 * th, co))
         if co:
             continue
+        # a ring narrower (or wider) than its tube: on each side a capsule along the ring
+        # axis whose inner surface is at the ring's inner radius over its thickness, with
+        # rounded edges (radius = half the thickness) the body slides over
         for side, sgn in (("l", 1.0), ("r", -1.0)):
-            a = c + sgn * cp.inner_radius * n_r - h * ax
-            b = c + sgn * cp.inner_radius * n_r + h * ax
+            off = c + sgn * (cp.inner_radius + h) * n_r
+            a, b = off - 0.5 * h * ax, off + 0.5 * h * ax
             name = f"ring{ri}{side}"
             ring_geoms[ri].append(name)
-            geoms.append(_box_xml(name, a, b, sgn * n_r, th, hz, "ring"))
+            geoms.append(f'<geom name="{name}" class="ring" type="capsule" '
+                         f'fromto="{_fmt(a)} {_fmt(b)}" size="{h:.9g}"/>')
 
     def ring_of(p):
         for ri, (c, ax, h, reach, _co) in enumerate(ring_spans):
@@ -350,6 +360,7 @@ def build_mjcf(problem, *, params: TwinParams | None = None,
                 grid += [cp.s - 0.5 * cp.thickness, cp.s + 0.5 * cp.thickness]
         grid = np.unique(np.asarray(grid))
         pts, tan, rad = _resample(ch, grid)
+        rad = rad + extra
         nl = np.cross(np.array([0.0, 0.0, 1.0])[None, :], tan)
         for sgn, side in ((1.0, "l"), (-1.0, "r")):
             w = pts + sgn * rad[:, None] * nl
@@ -449,15 +460,15 @@ def build_mjcf(problem, *, params: TwinParams | None = None,
   <joint armature="{st.armature:.9g}"/>
   <default class="hinge"><joint type="hinge" axis="0 0 1" damping="0" limited="true"
       range="{-0.5 * spec.bend_limit_max:.9g} {0.5 * spec.bend_limit_max:.9g}"
-      solreflimit="0.004 1" solimplimit="0.95 0.99 0.001"/></default>
+      solreflimit="0.002 1" solimplimit="0.99 0.999 0.001"/></default>
   <default class="seg"><geom contype="3" conaffinity="0" condim="3" friction="{mu:.9g} 0 0"
-      solref="{solref}" solimp="0.95 0.99 0.0005" margin="0"/></default>
+      solref="{solref}" solimp="{st.contact_solimp}" margin="0"/></default>
   <default class="wall"><geom contype="0" conaffinity="1" condim="3" friction="{mu:.9g} 0 0"
-      solref="{solref}" solimp="0.95 0.99 0.0005" rgba=".6 .6 .7 1"/></default>
+      solref="{solref}" solimp="{st.contact_solimp}" rgba=".6 .6 .7 1"/></default>
   <default class="ring"><geom contype="0" conaffinity="1" condim="3" friction="{mu:.9g} 0 0"
-      solref="{solref}" solimp="0.95 0.99 0.0005" rgba=".9 .3 .2 1"/></default>
+      solref="{solref}" solimp="{st.contact_solimp}" rgba=".9 .3 .2 1"/></default>
   <default class="guide"><geom contype="0" conaffinity="2" condim="1" friction="0 0 0"
-      solref="{solref}" solimp="0.95 0.99 0.0005" rgba=".3 .3 .3 .3"/></default>
+      solref="{solref}" solimp="{st.contact_solimp}" rgba=".3 .3 .3 .3"/></default>
 </default>
 <worldbody>
 {chr(10).join(geoms)}
@@ -536,6 +547,8 @@ class TwinRecord:
     inserted: float
     wall_force: float
     tension: float
+    jammed: tuple = ()
+    ext: tuple = ()
 
 
 class TwinSim:
@@ -636,12 +649,18 @@ class TwinSim:
 
     def deployed_mask(self) -> np.ndarray:
         """(N,) bool: joint j is past the entry (its path index >= 0)."""
-        return (self.base_slots() - 1.0 - np.arange(self.N)) > -1e-6
+        return ~self._behind()
+
+    def _behind(self) -> np.ndarray:
+        """(N,) bool: joint j is still behind the entry (commanded base position; a
+        joint within 1 % of a slot of the entry counts as deployed, as in the
+        quasi-static model's floor(ell))."""
+        return (self.base_target / self.L - 1.0 - np.arange(self.N)) < -0.01
 
     def _update_guide(self) -> None:
         """Only segments whose proximal joint is still behind the entry touch the guide
         (a deployed segment's rounded end must not be held by it)."""
-        behind = (self.base_slots() - 1.0 - np.arange(self.N)) < -1e-6
+        behind = self._behind()
         for j in range(self.N):
             self.m.geom_contype[self.seg_geoms[j]] = 3 if behind[j] else 1
 
@@ -667,7 +686,7 @@ class TwinSim:
                 K += w * mech.k_released
         # joints behind the entry belong to the rigid, guided stub (as in the
         # quasi-static model): locked straight
-        behind = (self.base_slots() - 1.0 - np.arange(N)) < -1e-6
+        behind = self._behind()
         K = K + behind * self.st.lock_stiffness
         self.K = K
         ref = Kq / K
@@ -698,7 +717,9 @@ class TwinSim:
         tc[: self.steer_k] = 1.0
         q = self.joint_angles()
         arm = self.spec.cap_radius * np.sin(self.spec.tendon_polar - 0.5 * self.sigma * q)
-        return self.sigma * self.T * tc * arm
+        # beyond q = 2 alpha the outlets touch: the arm is zero, never negative (a negative
+        # arm would let the tendon push the joint further open past the cap contact)
+        return self.sigma * self.T * tc * np.maximum(arm, 0.0)
 
     def _steer_update(self) -> None:
         """Tendon tension while steering (the quasi-static model's steering law).
@@ -798,7 +819,7 @@ class TwinSim:
             self.mj.mj_contactForce(self.m, d, i, self._buf)
             fn = max(0.0, float(self._buf[0]))
             tot += fn
-            if fn > 0.0 and -c.dist > self.max_penetration:
+            if fn > 0.01 and -c.dist > self.max_penetration:     # loaded contacts only
                 self.max_penetration = float(-c.dist)
             ring = max(self.geom_ring[g1], self.geom_ring[g2])
             seg = max(self.geom_seg[g1], self.geom_seg[g2])
@@ -816,7 +837,8 @@ class TwinSim:
         F, tot = self.contact_forces()
         self.records.append(TwinRecord(
             float(self.d.time), self.kind, 0, self._weight, F, None, prox, dist,
-            self.joint_angles(), self.base_slots(), tot, self.T))
+            self.joint_angles(), self.base_slots(), tot, self.T,
+            tuple(f.jammed for f in self.fjms), tuple(f.ext for f in self.fjms)))
 
     def finish_records(self) -> None:
         """Phase and passing mask of every record (vectorised, after the run): the phase
@@ -971,10 +993,18 @@ class TwinSim:
         target = (1.0 - e) * float(signed_target)
         self.sigma = 1.0 if target >= 0 else -1.0     # the tendon on the target's side
         self.steer_k = int(k)
-        self.steer_target = target
+        start = float(self.joint_angles()[: int(k)].mean())
+        self.steer_target = start
         self.steer_on = True
         self.update_springs()
-        self._run("steer", self.st.steer_time, self.mech.steer_time)
+        n = self._nsteps(self.st.steer_time)
+        n_ramp = max(1, int(0.7 * n))
+
+        def on_step(i):       # the tendon motor moves at a finite speed: ramp the target
+            self.steer_target = start + (target - start) * min(1.0, (i + 1) / n_ramp)
+
+        self._run("steer", self.st.steer_time, self.mech.steer_time, on_step)
+        self.steer_target = target
         self.settle()
 
     def slack(self) -> None:
@@ -1222,7 +1252,8 @@ def simulate(problem, bends=None, directions=None, cycles=None, mode: str = "fjm
     sim = make_sim(problem, params, st)
     t1 = time.perf_counter()
     diag = {"params": params.source, "timestep_s": st.timestep, "wall_boxes":
-            sim.layout.wall_count, "wall_friction": params.wall_friction}
+            sim.layout.wall_count, "wall_friction": params.wall_friction,
+            "ring_names": [cp.name for cp in problem.checkpoints]}
     status = "ok"
     try:
         run_cycles(sim, cycles, mode, progress)
@@ -1316,3 +1347,82 @@ def _lambda_ftl(problem, recs, total, window: int = 4, every: int = 10) -> float
         if rects:
             seq.append(np.asarray(rects, float))
     return _m.lambda_ftl(seq, problem.robot.diameter)
+
+
+# ---------------------------------------------------------------------------
+# Emulator hook: checkpoint sensors fed by the twin
+# ---------------------------------------------------------------------------
+class TwinSensors:
+    """Emulator sensor model ``model(board_state, t) -> {checkpoint: mN}`` (the
+    :class:`hw.emulator.Emulator` interface) whose readings come from a MuJoCo replay.
+
+    The replay runs once, up front (:func:`emulator_sensor_model`).  Each call matches
+    the board's state -- base position (mm), which FJMs are jammed, FJM depths (mm) --
+    to the nearest recorded twin state at or after the previous match (the board only
+    moves forward through a schedule) and returns each ring's filtered total force
+    (single-axis sensors: the sum over segments, paper Sec. V-B).  Cheap per call, so
+    it can run inside the emulator's firmware thread.
+    """
+
+    def __init__(self, result: TwinResult, segment_length: float, n_segments: int):
+        self.result = result
+        self.names = list(result.diagnostics.get("ring_names") or [])
+        recs = result.records
+        L_mm = 1000.0 * segment_length
+        self.force_mn = np.array([1000.0 * r.ring_force.sum(axis=1) for r in recs]) \
+            if recs else np.zeros((0, len(self.names)))
+        feats = []
+        for r in recs:
+            jam = [10.0 * float(j) for j in r.jammed] or [0.0] * 4
+            depth = [(e + n_segments) * L_mm for e in r.ext] or [0.0] * 4
+            feats.append([r.inserted * L_mm, *jam, *[0.2 * x for x in depth]])
+        self.features = np.asarray(feats, float).reshape(len(recs), -1)
+        self.L_mm = L_mm
+        self._last = 0
+        self.lock = None
+
+    def reset(self) -> None:
+        """Start matching from the beginning of the replay again (a new execution)."""
+        self._last = 0
+
+    def feature(self, board_state: dict) -> np.ndarray:
+        pos = board_state.get("positions_mm") or {}
+        jam = board_state.get("jammed") or {}
+        n = (self.features.shape[1] - 1) // 2 if self.features.size else 4
+        f = [float(pos.get("base", 0.0))]
+        f += [10.0 * float(bool(jam.get(k, jam.get(str(k), False)))) for k in range(1, n + 1)]
+        f += [0.2 * float(pos.get(f"fjm{k}", 0.0)) for k in range(1, n + 1)]
+        return np.asarray(f, float)
+
+    def __call__(self, board_state: dict, t: float = 0.0) -> dict:
+        if not len(self.features):
+            return dict.fromkeys(self.names, 0.0)
+        x = self.feature(board_state)
+        cand = self.features[self._last:]
+        dist = np.abs(cand - x[None, : cand.shape[1]]).sum(axis=1)
+        k = self._last + int(np.argmin(dist))
+        # never run ahead of the board by more than a little: allow going back to the
+        # best match overall if the forward search is far off (a resumed execution)
+        if dist.min() > 5.0:
+            full = np.abs(self.features - x[None, : self.features.shape[1]]).sum(axis=1)
+            k = int(np.argmin(full))
+        self._last = k
+        return {n: round(float(self.force_mn[k, i]), 3) for i, n in enumerate(self.names)}
+
+
+def emulator_sensor_model(problem, bends=None, directions=None, cycles=None, *,
+                          mode: str = "fjm", strategy: str | None = "ES1", params=None,
+                          settings: TwinSettings | None = None,
+                          result: TwinResult | None = None) -> TwinSensors:
+    """Factory of the emulator's force-reading hook (``Emulator(sensor_model=...)``):
+    replays the execution in the twin (or reuses ``result``) and returns a
+    :class:`TwinSensors`.  Arguments as :func:`simulate`.  Raises BadInputError if the
+    twin extra is missing or the replay went unstable."""
+    if result is None:
+        result = simulate(problem, bends, directions, cycles, mode=mode, strategy=strategy,
+                          params=params, settings=settings)
+    if result.status == "unstable":
+        raise BadInputError(f"{problem.file or problem.name}: the MuJoCo replay for the "
+                            f"sensor model was unstable ({result.diagnostics.get('error')}).")
+    result.diagnostics.setdefault("ring_names", [cp.name for cp in problem.checkpoints])
+    return TwinSensors(result, problem.robot.segment_length, problem.robot.segment_count)

@@ -73,16 +73,17 @@ def test_inner_tendon_pull_at_15deg_is_full_straight_gap():
     assert pulls["tendon3"] < 0
 
 
-@settings(max_examples=40, deadline=None)
+@settings(max_examples=40, deadline=None, derandomize=True)
 @given(st.floats(0.5, 14.9), st.floats(0, 360))
 def test_bend_within_limit_accepted_and_implied_bend_not_larger(bend, direction):
     pulls = tendon_pulls_for_bend(bend, direction, T)
-    assert tendon_bend_margin_mm(pulls, T) >= -1e-9
+    # golden-section accuracy ~1e-6 mm, far inside the board's 1.25e-3 mm step tolerance
+    assert tendon_bend_margin_mm(pulls, T) >= -2e-5
     # the pulled tendons alone are satisfiable with at most the commanded bend
     assert implied_bend_deg(pulls, T) <= bend + 2e-3   # search accuracy ~1e-3 deg
 
 
-@settings(max_examples=80, deadline=None)
+@settings(max_examples=80, deadline=None, derandomize=True)
 @given(st.floats(0, 0.79), st.floats(0, 0.79), st.integers(0, 3))
 def test_board_refuses_exactly_the_pulls_that_need_more_than_15deg(p1, p2, k):
     # two adjacent tendons pulled, the other two paid out
@@ -90,8 +91,10 @@ def test_board_refuses_exactly_the_pulls_that_need_more_than_15deg(p1, p2, k):
     pulls = {a: -1.5 for a in ("tendon1", "tendon2", "tendon3", "tendon4")}
     pulls[a1], pulls[a2] = p1, p2
     pulls = {a: T[a].to_mm(T[a].to_steps(v)) for a, v in pulls.items()}   # what the board sees
-    need = implied_bend_deg(pulls, T)
-    if abs(need - 15.0) < 0.05:
+    # the board accepts pulls within half a micro-step (1.25 um) of reachable ones
+    need = implied_bend_deg(pulls, T, tol_mm=0.5 / T["tendon1"].steps_per_mm)
+    margin = tendon_bend_margin_mm(pulls, T, iters=36)
+    if abs(need - 15.0) < 0.05 or abs(margin + 0.5 / T["tendon1"].steps_per_mm) < 3e-5:
         return          # too close to the boundary for the step-rounding tolerance
     bad = check_command(MachineState(), Move(pulls, 5.0), T)
     if need > 15.0:

@@ -10,6 +10,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+from planner.errors import BadInputError
 from planner.mechanics import (
     MechanicsParams,
     cycles_from_path,
@@ -20,7 +21,6 @@ from planner.mechanics import (
 from planner.mechanics.chain import SAMPLE_T
 from planner.mechanics.ftl import fjm_friction, fjm_passage, get_model
 from planner.mechanics.params import load_params
-from planner.errors import BadInputError
 from planner.robot import RobotSpec
 
 SPEC = RobotSpec()

@@ -269,14 +269,17 @@ def test_plan_file_validation_names_the_field(tmp_path):
 # --------------------------------------------------------------------------- force vs naive
 @pytest.mark.parametrize("name", ["s_sharp", "c_sharp"])
 def test_optimised_peak_force_not_above_the_naive_plan(name):
-    """The mechanics model's simulation (not the NLP's own model) of the optimised plan
-    against the naive plan (centre line, one segment per cycle, ES1)."""
+    """The mechanics model's simulation (not the NLP's own model) of the chosen plan
+    against the naive plan (centre line, one segment per cycle, ES1).  The naive plan
+    competes in the discrete choice, so the chosen plan's score is never worse; its
+    peak must not be either."""
     prob = problem(name)
     th, g, cyc, _ = O.naive_plan(prob)
     naive = O.predict(prob, th, g, cyc, mode="fjm", strategy="ES1", record_rects=False)
     res = O.choose_by_simulation(prob, optimised(name))
     assert res.predicted is not None and naive is not None
     independent_check(prob, res)
+    assert res.solver["chosen_source"] in ("nlp", "reference")
     assert (res.predicted.metrics["peak_wall_force_n"]
             <= naive.metrics["peak_wall_force_n"] + 1e-9)
 

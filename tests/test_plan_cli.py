@@ -22,7 +22,7 @@ ROOT = Path(__file__).resolve().parents[1]
 def test_plan_writes_a_valid_plan_file(tmp_path, capsys):
     out = tmp_path / "plan.json"
     rc = main(["plan", str(ROOT / "problems" / "s_sharp.toml"), "-o", str(out), "--seed", "3",
-               "--planner", "EST", "--time-limit", "20"])
+               "--planner", "EST", "--time-limit", "20", "--stop-after", "search"])
     assert rc == 0
     cap = capsys.readouterr()
     assert "wrote" in cap.out and "min clearance" in cap.out
@@ -66,6 +66,15 @@ def test_infeasible_problems_exit_2_with_the_diagnosis(tmp_path, capsys, name, t
     assert os.listdir(tmp_path) == []
 
 
+def test_stop_after_search_writes_only_the_search_sections(tmp_path):
+    out = tmp_path / "p.json"
+    assert main(["plan", str(ROOT / "problems" / "c_gentle.toml"), "-o", str(out),
+                 "--stop-after", "search"]) == 0
+    plan = read_plan(out)
+    assert set(plan) == {"format", "robot", "problem", "path", "solver"}
+    assert set(plan["solver"]["stage_times_s"]) == {"load", "search"}
+
+
 def test_malformed_problem_exits_2(tmp_path, capsys):
     rc = main(["plan", str(ROOT / "problems" / "bad" / "unknown_key.toml"), "-o",
                str(tmp_path / "p.json")])
@@ -87,7 +96,8 @@ def test_same_seed_same_plan_across_processes(tmp_path):
         out = tmp_path / f"p{i}.json"
         r = subprocess.run([sys.executable, "-m", "planner.cli", "plan",
                             str(ROOT / "problems" / "c_gentle.toml"), "-o", str(out),
-                            "--seed", "11"], capture_output=True, text=True, cwd=ROOT,
+                            "--seed", "11", "--stop-after", "search"],
+                           capture_output=True, text=True, cwd=ROOT,
                            timeout=120)
         assert r.returncode == 0, r.stderr
         assert "nanobind" not in r.stderr            # no leaked OMPL objects at exit

@@ -42,7 +42,7 @@ def test_plan_has_the_design_shape(plan):
     assert p["path"]["min_clearance_mm"] == pytest.approx(res.min_clearance * 1000, abs=1e-6)
     assert p["path"]["length_mm"] == pytest.approx(res.length * 1000, abs=1e-6)
     s = p["solver"]["search"]
-    assert (s["planner"], s["seed"], s["status"]) == ("RRT", 0, "exact")
+    assert (s["planner"], s["seed"], s["status"]) == (search.DEFAULT_PLANNER, 0, "exact")
     assert s["time_s"] > 0
 
 

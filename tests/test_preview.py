@@ -256,6 +256,7 @@ def test_cost_curve_plot_and_summary_section(tmp_path):
         fig, man = build_cost_curve([{"series": "solve", **p} for p in pts])
     [ax] = fig.axes
     assert ax.get_yscale() == "log"            # 0.42 .. 28 s spans more than 30x
+    assert ax.get_xscale() == "log"            # 180 .. 3000 mm spans more than 10x
     assert [t.get_text() for t in ax.get_legend().get_texts()] == ["solve"]
     assert ax.get_xlabel() == "path length (mm)" and man.legends["cost:s"] == ("solve",)
     mods = {"plan": types.SimpleNamespace(cost_curve=lambda: pts),
@@ -267,3 +268,51 @@ def test_cost_curve_plot_and_summary_section(tmp_path):
     assert len(rows) == 4 and rows[0].startswith("| plan | 180 | 0.416 s |")
     assert _cost_curve_section({"hw": types.SimpleNamespace()}, ["hw"], tmp_path)[-2] == \
         "No benchmark reported cost-against-length points."
+
+
+def test_preview_cli(tmp_path, capsys):
+    """`jsnake preview PLAN -o PNG --animate GIF --json` on a real plan file."""
+    import json
+
+    from planner.cli import main
+    from planner.commands.run import reference_plan
+    from planner.planfile import write_plan
+    problem = load_problem(ROOT / "problems" / "c_gentle.toml")
+    plan_path = write_plan(tmp_path / "p.json", reference_plan(problem))
+    rc = main(["preview", str(plan_path), "-o", str(tmp_path / "p.png"), "--animate",
+               str(tmp_path / "p.gif"), "--json"])
+    cap = capsys.readouterr()
+    assert rc == 0, cap.err
+    man = json.loads(cap.out)
+    assert man["checkpoints"] == ["bottom", "middle", "top"] and set(man["modes"]) == {
+        "fjm", "tdcr"}
+    assert (tmp_path / "p.png").stat().st_size > 20_000
+    assert (tmp_path / "p.gif").stat().st_size > 5_000
+    assert "animation:" in cap.err and "mechanics model states" in cap.err
+
+
+def test_preview_cli_bad_input(tmp_path, capsys):
+    import json
+
+    from planner.cli import main
+    from planner.commands.run import reference_plan as compiled_plan
+    assert main(["preview", str(tmp_path / "none.json")]) == 2
+    assert "does not exist" in capsys.readouterr().err
+    problem = load_problem(ROOT / "problems" / "c_gentle.toml")
+    plan = compiled_plan(problem)
+    plan["problem"]["file"] = str(tmp_path / "moved.toml")
+    (tmp_path / "p.json").write_text(json.dumps(plan))
+    assert main(["preview", str(tmp_path / "p.json"), "-o", str(tmp_path / "p.png")]) == 2
+    err = capsys.readouterr().err
+    assert "--problem" in err and "moved.toml" in err and "Traceback" not in err
+    assert main(["preview", str(tmp_path / "p.json"), "-o", str(tmp_path / "p.jpeg")]) == 2
+    assert not (tmp_path / "p.png").exists() and not (tmp_path / "p.jpeg").exists()
+    # with --problem it renders, and a changed problem file is reported, not fatal
+    assert main(["preview", str(tmp_path / "p.json"), "-o", str(tmp_path / "p.png"),
+                 "--problem", str(ROOT / "problems" / "c_gentle.toml"), "--no-compare"]) == 0
+    plan["problem"]["sha256"] = "0" * 64
+    (tmp_path / "q.json").write_text(json.dumps(plan))
+    capsys.readouterr()
+    assert main(["preview", str(tmp_path / "q.json"), "-o", str(tmp_path / "q.png"),
+                 "--problem", str(ROOT / "problems" / "c_gentle.toml"), "--no-compare"]) == 0
+    assert "has changed since the plan was made" in capsys.readouterr().err

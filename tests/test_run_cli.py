@@ -24,8 +24,9 @@ def test_bundled_problems_are_the_shipped_ones():
 
 
 def test_run_one_problem_end_to_end(tmp_path, capsys):
-    rc = main(["run", str(C_GENTLE), "--reference", "-o", str(tmp_path), "--time-scale",
-               "0.002", "--json"])
+    """The README's main command: real search + optimisation + schedule, then preview,
+    emulated execution with journal, and report."""
+    rc = main(["run", str(C_GENTLE), "-o", str(tmp_path), "--time-scale", "0.002", "--json"])
     cap = capsys.readouterr()
     assert rc == 0, cap.err
     [oc] = json.loads(cap.out)
@@ -34,8 +35,10 @@ def test_run_one_problem_end_to_end(tmp_path, capsys):
     for name in ("plan.json", "preview.png", "journal.jsonl", "report.png"):
         assert (out / name).is_file(), name
     assert sorted(oc["files"]) == ["journal", "plan", "preview", "report"]
-    plan = json.loads((out / "plan.json").read_text())
+    from planner.planfile import read_plan
+    plan = read_plan(out / "plan.json")           # a valid plan file, as `jsnake plan` writes
     assert len(plan["path"]["joints"]) == 12 and oc["cycles"] == len(plan["cycles"])
+    assert "search" in plan["solver"] and plan["schedule"]
     # the journal records every schedule command as done, and the emulator's sensors
     recs = [json.loads(x) for x in (out / "journal.jsonl").read_text().splitlines()]
     done = {r["index"] for r in recs if r["type"] == "done" and r.get("index") is not None}

@@ -13,6 +13,8 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from planner import geometry, kinematics, search
 from planner.errors import InfeasibleProblemError
@@ -252,3 +254,48 @@ def test_clearance_field_interpolates_the_signed_distance(name):
     assert f.evaluated > 0
     far = f(np.array([[10.0, 10.0, 10.0]]))
     assert far[0] == -np.inf
+
+
+# ----------------------------------------------------------------------------- properties
+_C_SHARP = None
+
+
+def _c_sharp():
+    global _C_SHARP
+    if _C_SHARP is None:
+        _C_SHARP = _load("c_sharp")
+    return _C_SHARP
+
+
+@settings(max_examples=50, deadline=None)
+@given(st.lists(st.floats(-20.0, 20.0), min_size=12, max_size=12))
+def test_verify_path_flags_exactly_the_joints_above_the_limit(signed_deg):
+    """For any planar chain, the bend messages name exactly the joints above 15 deg and
+    the tip message appears exactly when the tip is outside the tolerance."""
+    problem = _c_sharp()
+    k = np.radians(signed_deg)
+    bends, dirs = np.abs(k), np.where(k < 0, math.pi, 0.0)
+    msgs = search.verify_path(problem, bends, dirs)
+    flagged = sorted(int(m.split()[1]) for m in msgs if m.startswith("joint "))
+    assert flagged == [i for i, d in enumerate(signed_deg) if abs(d) > 15.0 + 1e-7]
+    h0 = math.atan2(problem.entry.direction[1], problem.entry.direction[0])
+    tip = kinematics.planar_forward_kinematics(problem.robot, k, entry_heading=h0).tip
+    far = np.linalg.norm(tip - problem.goal.position) > problem.goal.tolerance
+    assert any(m.startswith("the tip is ") for m in msgs) == far
+
+
+def _die():
+    import os
+    import signal
+
+    os.kill(os.getpid(), signal.SIGKILL)
+
+
+def test_a_dying_search_process_is_a_search_failure_not_a_hang():
+    from planner.errors import SearchFailedError
+
+    with pytest.raises(SearchFailedError, match=r"died without a result \(signal 9\)"):
+        search._run_isolated(_die)
+    # and an exception inside the child comes back as itself
+    with pytest.raises(ZeroDivisionError):
+        search._run_isolated(divmod, 1, 0)

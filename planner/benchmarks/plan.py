@@ -109,7 +109,12 @@ def _plans(progress, repeats):
         sim_t = time.perf_counter() - t0
         sched = S.compile_schedule(prob, res.bends, res.directions, res.cycles)
         dur = S.schedule_duration(sched, prob.robot)
+        nlp_sim = [c for c in res.solver.get("shortlist", []) if c.get("source") == "nlp"]
+        nlp_best = min(nlp_sim, key=lambda c: c["score"]) if nlp_sim else None
         rows.append({"name": prob.name, "dim": prob.dim, "naive": _peak_mean(naive_pred),
+                     "nlp_sim": (nlp_best["peak_mN"], nlp_best["mean_mN"]) if nlp_best
+                     else (float("nan"), float("nan")),
+                     "source": res.solver.get("chosen_source", "nlp"),
                      "opt": _peak_mean(res.predicted), "tdcr": _peak_mean(tdcr_pred),
                      "nlp_peak": res.objective["force_peak_mN"],
                      "naive_cycles": len(cyc), "cycles": len(res.cycles),
@@ -144,7 +149,11 @@ def _solvers(progress):
     prob = load_problem(ROOT / "problems" / "c_gentle.toml")
     ref = prob.reference_bends()
     rows = []
-    for fm in (O.ClearanceForceModel(), O.default_force_model(prob, "fjm")):
+    models = [O.ClearanceForceModel()]
+    mech = O.default_force_model(prob, "fjm")
+    if mech.name != models[0].name:
+        models.append(mech)
+    for fm in models:
         fm_name = fm.name
         for solver in ("ipopt", "feasiblesqpmethod", "sqpmethod"):
             try:
@@ -212,6 +221,14 @@ def run(args, progress) -> str:
     quick = bool(getattr(args, "quick", False))
     reps = 1 if quick else 3
     t_all = time.perf_counter()
+    from planner import optimize as O
+    from planner.problem import load_problem
+    probe = O.default_force_model(load_problem(ROOT / "problems" / "c_gentle.toml"), "fjm")
+    fm_note = ("the 2D problems use the mechanics model's CasADi force core"
+               if probe.name == "mechanics" else
+               f"WARNING: the mechanics force core was unavailable ({probe.fallback_reason}); "
+               "the 2D rows used the clearance stand-in")
+    progress(fm_note)
     plans = _plans(progress, reps)
     cli = _cli_times(progress, 1 if quick else 3)
     solvers = _solvers(progress)
@@ -229,20 +246,25 @@ def run(args, progress) -> str:
          "model's `simulate` (peak / mean wall force over the execution, mN); 3D problems "
          "cannot be simulated (the model is planar): their row gives the NLP's clearance "
          "stand-in objective only.  Durations are the compiled schedules' (s).", "",
-         "| problem | naive peak / mean | optimised peak / mean | opt / naive | "
-         "tendon-only peak | tendon-only / opt | cycles naive -> opt (partition) | "
-         "strategy | duration naive -> opt (ratio) |",
-         "|---|---|---|---|---|---|---|---|---|"]
+         "'best NLP' is the best NLP candidate under the simulation; 'chosen' is the "
+         "plan after the discrete choices by simulation, in which the naive plan competes "
+         "(source = nlp or reference).", "",
+         "| problem | naive peak / mean | best NLP peak / mean | NLP / naive | "
+         "chosen peak / mean (source) | tendon-only peak | tendon-only / chosen | "
+         "cycles naive -> chosen (partition) | strategy | duration naive -> chosen (ratio) |",
+         "|---|---|---|---|---|---|---|---|---|---|"]
     for r in plans:
         npk, nmn = r["naive"]
         opk, omn = r["opt"]
         tpk, _ = r["tdcr"]
-        ratio = opk / npk if npk and math.isfinite(npk) and npk > 0 else float("nan")
         tr = tpk / opk if opk and math.isfinite(opk) and opk > 0 else float("nan")
-        opt_cell = (f"{_fmt(opk)} / {_fmt(omn)}" if math.isfinite(opk) else
+        bpk, bmn = r["nlp_sim"]
+        ratio = bpk / npk if npk and math.isfinite(npk) and npk > 0 else float("nan")
+        opt_cell = (f"{_fmt(opk)} / {_fmt(omn)} ({r['source']})" if math.isfinite(opk) else
                     f"n/a (NLP stand-in {_fmt(r['nlp_peak'])})")
-        L.append(f"| {r['name']} | {_fmt(npk)} / {_fmt(nmn)} | {opt_cell} | {_fmt(ratio, 2)} | "
-                 f"{_fmt(tpk)} | {_fmt(tr, 1)} | {r['naive_cycles']} -> {r['cycles']} "
+        L.append(f"| {r['name']} | {_fmt(npk)} / {_fmt(nmn)} | {_fmt(bpk)} / {_fmt(bmn)} | "
+                 f"{_fmt(ratio, 2)} | {opt_cell} | {_fmt(tpk)} | {_fmt(tr, 1)} | "
+                 f"{r['naive_cycles']} -> {r['cycles']} "
                  f"{r['partition']} | {r['strategy']} | {r['naive_dur']:.0f} -> {r['dur']:.0f} "
                  f"({r['dur'] / r['naive_dur']:.2f}) |")
     L += ["", "## Solve times", "",

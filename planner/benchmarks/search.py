@@ -114,7 +114,8 @@ def _markdown(rows, seeds, planners, tl, total, load0, load1, search) -> str:
          f" ({platform.python_implementation()} {platform.python_version()}, "
          f"{os.cpu_count()} CPUs, load average {load0[0]:.1f} at the start and "
          f"{load1[0]:.1f} at the end: the machine is shared, so times are noisy).", "",
-         f"Every shipped problem x planners {', '.join(planners)} x {seeds} seeds "
+         f"Problems {', '.join(sorted({r['problem'] for r in rows}))} (every shipped "
+         f"`problems/*.toml` unless filtered) x planners {', '.join(planners)} x {seeds} seeds "
          f"(seeds 0..{seeds - 1}), time limit {tl:g} s per run; {total:.0f} s in all.  "
          "A run counts as solved only when `find_path` returns an exact path that passed the "
          "exact check (rolling-cap FK, every bend <= limit, every segment capsule clear by the "

@@ -144,6 +144,7 @@ def _optimize_arguments(p) -> None:
 
 def stage_optimize(ctx: PlanContext) -> None:
     from .. import optimize as O
+    from ..planfile import plan_add_optimized
 
     a = ctx.args
     strategy = None if str(a.strategy).lower() == "auto" else str(a.strategy).upper()
@@ -170,6 +171,7 @@ def stage_optimize(ctx: PlanContext) -> None:
     res.solver["simulate_time_s"] = time.perf_counter() - t0
     ctx.results["optimize"] = res
     ctx.results["tendon_only"] = tdcr
+    plan_add_optimized(ctx.plan, ctx.problem, res, tendon_only=tdcr)
     s = res.solver
     ctx.summary.append(
         f"optimise: {s['name']} {s['status']}, {len(res.cycles)} cycles "
@@ -197,15 +199,14 @@ def stage_optimize(ctx: PlanContext) -> None:
 
 def stage_schedule(ctx: PlanContext) -> None:
     from .. import schedule as S
-    from ..planfile import plan_add_optimized
+    from ..planfile import plan_add_schedule
 
     res = ctx.results["optimize"]
     sched = S.compile_schedule(ctx.problem, res.bends, res.directions, res.cycles,
                                mode=res.mode)        # interlocks checked inside
     dur = S.schedule_duration(sched, ctx.problem.robot)
     ctx.results["schedule"] = sched
-    plan_add_optimized(ctx.plan, ctx.problem, res, schedule=sched, duration_s=dur,
-                       tendon_only=ctx.results.get("tendon_only"))
+    plan_add_schedule(ctx.plan, sched, dur)
     n_sw = ctx.plan["execution"]["jam_switches"]
     ctx.summary.append(f"schedule: {len(sched)} commands, {len(res.cycles)} cycles, "
                        f"{n_sw} jam switches, duration {dur:.1f} s (interlocks passed)")
@@ -241,6 +242,11 @@ def register(sub) -> None:
                    help=f"OMPL control planner (default {DEFAULT_PLANNER})")
     p.add_argument("--time-limit", type=float, default=DEFAULT_TIME_LIMIT,
                    help=f"search time limit in s (default {DEFAULT_TIME_LIMIT:g})")
+    p.add_argument("--stop-after", default=None, metavar="STAGE",
+                   choices=[s.name for s in STAGES if s.name not in ("load", "write")],
+                   help="run the stages up to STAGE, then write the plan so far (one of "
+                        + ", ".join(s.name for s in STAGES if s.name not in ("load", "write"))
+                        + ")")
     for hook in ARGUMENT_HOOKS:
         hook(p)
     p.set_defaults(func=run)
@@ -252,10 +258,16 @@ def run(args) -> int:
                             f"{args.time_limit:g}.")
     out = Path(args.output) if args.output else Path(Path(args.file).stem + ".plan.json")
     ctx = PlanContext(args=args, output=out)
+    stop = getattr(args, "stop_after", None)
+    skipping = False
     for stage in STAGES:
+        if skipping and stage.name != "write":
+            continue
         t0 = time.perf_counter()
         stage.run(ctx)
         ctx.timings[stage.name] = time.perf_counter() - t0
+        if stage.name == stop:
+            skipping = True
     for line in ctx.summary:
         print(line)
     return 0

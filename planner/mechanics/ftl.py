@@ -118,6 +118,7 @@ class FtlSimulator:
         self.z_by_body = {}     # body joint id -> angle (warm start)
         self.wall_friction = False
         self._ring_of = np.full(self.N, -1)
+        self._ev_cache = None
         self.tube_extra = 0.0   # m added to the tube radius (paper rig: rings narrowest)
         self.fn_by_body = {}    # body segment id -> last sample contact forces (N)
         self.phi_by_body = {}   # body segment id -> last heading (rad)
@@ -127,15 +128,17 @@ class FtlSimulator:
         self.unconverged = 0
         self.fjms = [FjmState(i + 1, az, rest=np.zeros(self.n_path + 1))
                      for i, az in enumerate(spec.fjm_azimuths)]
+        self.riding = set()      # FJM indices carried with the body (released)
         if mode == "tdcr":
+            # "the prototype without activating the FJMs" (Sec. V-B): all vented, carried
             for f in self.fjms:
                 f.jammed = False
+                self.riding.add(f.index)
         self.steer_on = False
         self.steer_target = 0.0
         self.steer_k = 1
         self.tendon_sigma = 1.0
         self.cycle_index = -1
-        self.riding = set()      # FJM indices carried with the body (released)
         self.loads = None
 
     # ------------------------------------------------------------------ params
@@ -161,7 +164,7 @@ class FtlSimulator:
         KQ = np.zeros(len(u))
         for f in self.fjms:
             depth = self.ell if f.index in self.riding else f.depth
-            phi = np.clip(depth - u, 0.0, 1.0)
+            phi = np.minimum(np.maximum(depth - u, 0.0), 1.0)
             if f.jammed:
                 ext = np.zeros(self.n_path + 2)
                 nd = int(math.floor(depth + 1e-9))
@@ -239,16 +242,16 @@ class FtlSimulator:
         for k, ring in enumerate(self.rings):
             inside = np.abs(s - ring.s) < 0.5 * ring.thickness + 5e-4
             w[inside] = 0.0
-            for i in range(mj):
-                along = float((ring.centre - pm[i]) @ tdir[i]) / self.L
-                if -1e-9 <= along <= 1.0 + 1e-9 or (
-                        along > 1.0 and i == mj - 1 and along * self.L < self.L + 1e-9):
-                    rt[i] = min(max(along, 0.0), 1.0)
-                    rc[i] = ring.centre
-                    rn[i] = np.array([-ring.axis[1], ring.axis[0]])
-                    rR[i] = ring.inner_radius
-                    rw[i] = 1.0
-                    rk[i] = k
+            if not mj:
+                continue
+            along = ((ring.centre[None, :] - pm[:mj]) * tdir[:mj]).sum(1) / self.L
+            sel = np.nonzero((along >= -1e-9) & (along <= 1.0 + 1e-9))[0]
+            rt[sel] = np.clip(along[sel], 0.0, 1.0)
+            rc[sel] = ring.centre
+            rn[sel] = (-ring.axis[1], ring.axis[0])
+            rR[sel] = ring.inner_radius
+            rw[sel] = 1.0
+            rk[sel] = k
         P[sl["ring_t"]] = rt
         P[sl["ring_c"]] = rc.ravel()
         P[sl["ring_n"]] = rn.ravel()
@@ -259,6 +262,8 @@ class FtlSimulator:
         P[sl["samp_n"]] = env.nrm[idx].ravel()
         P[sl["samp_R"]] = env.rad[idx] + tube_extra
         P[sl["samp_w"]] = w
+        self._last_s = s
+        self._last_X = X
         return idx, s
 
     def _warm(self, mj):
@@ -291,12 +296,22 @@ class FtlSimulator:
                     self.phi_by_body[mj - 1 - i] = float(ev["phi"][i, 0])
                 P[self.sl["samp_F"]] = self._wall_friction_loads(P, mj)
                 z, res = self.model.solve(z, P)
+            # keep the assignment if no sample moved by more than 1 mm in the solve
+            ev = self.model.evaluate(z, P)
+            phi = ev["phi"][:mj, 0]
+            tdir = np.stack([np.cos(phi), np.sin(phi)], 1)
+            Xn = (ev["pm"][:mj, None, :] + np.asarray(SAMPLE_T)[None, :, None] * self.L
+                  * tdir[:, None, :]).reshape(-1, 2)
+            if np.max(np.abs(Xn - self._last_X)) < 1e-3:
+                self._ev_cache = (z, ev)
+                break
             P2 = P.copy()
-            ring_of = self._ring_of
+            ring_of, last_s, last_X = self._ring_of, self._last_s, self._last_X
             idx, _s = self._assign(P2, z, mj)
             moved = np.abs(self.env.s[idx] - self.env.s[idx_prev])
             if np.all(moved < 1.5e-3) and np.array_equal(ring_of, self._ring_of):
-                self._ring_of = ring_of      # keep the assignment the solve used
+                # the solve's assignment stands
+                self._ring_of, self._last_s, self._last_X = ring_of, last_s, last_X
                 break
             P = P2
             idx_prev = idx
@@ -309,11 +324,17 @@ class FtlSimulator:
         self._record(kind, duration, P, z, mj, res)
 
     def _record(self, kind, duration, P, z, mj, res):
-        ev = self.model.evaluate(z, P)
-        S0 = len(SAMPLE_T)
-        for i in range(mj):
-            self.fn_by_body[mj - 1 - i] = ev["samp_f"].ravel()[i * S0:(i + 1) * S0].copy()
-            self.phi_by_body[mj - 1 - i] = float(ev["phi"][i, 0])
+        cache, self._ev_cache = self._ev_cache, None
+        if cache is not None and cache[0] is z:
+            ev = cache[1]
+        else:
+            ev = self.model.evaluate(z, P)
+        if self.mode == "tdcr" or self.params.mu_wall > 0:
+            S0 = len(SAMPLE_T)
+            sf = ev["samp_f"].ravel()
+            for i in range(mj):
+                self.fn_by_body[mj - 1 - i] = sf[i * S0:(i + 1) * S0].copy()
+                self.phi_by_body[mj - 1 - i] = float(ev["phi"][i, 0])
         nr = len(self.rings)
         N = self.spec.segment_count
         ring_force = np.zeros((nr, N))
@@ -329,18 +350,17 @@ class FtlSimulator:
             tdir = np.stack([np.cos(ev["phi"][:mj, 0]), np.sin(ev["phi"][:mj, 0])], 1)
             X = (ev["pm"][:mj, None, :] + np.asarray(SAMPLE_T)[None, :, None] * self.L
                  * tdir[:, None, :]).reshape(-1, 2)
-            u = P[self.sl["s_first"]][0] / self.L + np.arange(mj)
-            sg = ((u[:, None] + np.asarray(SAMPLE_T)[None, :]) * self.L).ravel()
-            s_samp = self.env.assign(X, s_guess=sg, window=0.008)[1].reshape(mj, S)
+            del X
+            # route arc length of the samples from the assignment the solve used (the body
+            # moves laterally by < 1 mm in a solve)
+            s_samp = self._last_s[: mj * S].reshape(mj, S)
             rf = ev["ring_f"].ravel()[:mj]
             for k, ring in enumerate(self.rings):
+                # body segment b = mj - 1 - i (head = 0): reverse the chain order
                 fk = np.where(self._ring_of[:mj] == k, rf, 0.0)
-                for i in range(mj):
-                    b = mj - 1 - i
-                    if b < N:
-                        ring_force[k, b] = fk[i]
-                        passing[k, b] = (s_samp[i, 0] - 0.5 * ring.thickness <= ring.s
-                                         <= s_samp[i, -1] + 0.5 * ring.thickness)
+                ring_force[k, :mj] = fk[::-1]
+                passing[k, :mj] = ((s_samp[:, 0] - 0.5 * ring.thickness <= ring.s)
+                                   & (ring.s <= s_samp[:, -1] + 0.5 * ring.thickness))[::-1]
             samp = np.concatenate([samp_f.ravel(), rf])
             wall = float(samp.sum())
             peak = float(samp.max(initial=0.0))
@@ -382,9 +402,7 @@ class FtlSimulator:
             return F, mom
         z = self._warm(mj)
         q = z[:mj]
-        P, _mj, _u = self._params(None)
-        ev = self.model.evaluate(z, P)
-        phi = ev["phi"].ravel()[:mj]
+        phi = self.env.entry[2] + np.cumsum(q)     # rolling caps add no rotation
         tdir = np.stack([np.cos(phi), np.sin(phi)], 1)
         bend = np.abs(q)
         gam = np.where(q >= 0, 0.0, math.pi)
@@ -392,7 +410,7 @@ class FtlSimulator:
         for fi in sliders:
             f = self.fjms[fi - 1]
             depth = self.ell if fi in self.riding else f.depth
-            span = np.clip(depth - u, 0.0, 1.0)
+            span = np.minimum(np.maximum(depth - u, 0.0), 1.0)
             mag = span * fjm_friction(self.spec, self.params, bend, f.azimuth - gam)
             y = rho * math.cos(f.azimuth)
             F[:mj] += direction * mag[:, None] * tdir
@@ -448,7 +466,9 @@ class FtlSimulator:
                 d0 = f.depth
                 dist = self.ell - d0
                 if dist > 1e-9:
-                    steps = max(1, int(math.ceil(nsub * dist - 1e-9)))
+                    # the body does not move while an FJM is extended: one state with the
+                    # friction of the whole passage (its span grows to the new depth)
+                    steps = max(1, int(math.ceil(self.params.extend_substeps * dist - 1e-9)))
                     for s in range(steps):
                         self.loads = self._friction_loads([fi], +1.0)
                         f.depth = d0 + dist * (s + 1) / steps

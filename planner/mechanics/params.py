@@ -23,7 +23,8 @@ FITTED = ("k_body", "k_jammed", "fjm_friction_per_rad", "fjm_offset_friction",
 
 @dataclass(frozen=True)
 class MechanicsParams:
-    """Model parameters (SI).  Defaults are the pre-calibration guesses.
+    """Model parameters (SI).  Defaults: the start of ``jsnake calibrate`` (the result of
+    an earlier calibration run, rounded); the packaged file holds the fitted values.
 
     k_body : N m/rad, rotational stiffness of one joint of the bare body (rolling caps,
         membrane, slack tendons); rest shape straight.  Fitted.
@@ -51,23 +52,24 @@ class MechanicsParams:
     contact_smoothing : m, smoothing length of the penalty's positive part.
     segment_mass : kg per segment (used only if the problem enables gravity).
     nt_threshold : N, a mean force below this is reported as no touch (0).
-    substeps_per_segment : quasi-static sub-steps per segment of base advance / FJM extension.
+    substeps_per_segment : quasi-static sub-steps per segment of base advance.
+    extend_substeps : sub-steps per segment of an FJM extension (the body does not move).
     base_speed, fjm_speed : m/s, advance and extension speeds (time weights of the mean).
     steer_time : s, duration of a tendon steering step.
     switch_time : s, jam/release time (~2 s, Sec. VI).
     version : str; provenance : dict (how and when the values were obtained).
     """
 
-    k_body: float = 0.03
-    k_jammed: float = 0.03
+    k_body: float = 0.0005
+    k_jammed: float = 0.5
     stiffness_ratio: float = 35.0
     fjm_friction_base: float = 0.0
-    fjm_friction_per_rad: float = 1.6
-    fjm_offset_friction: float = 200.0
+    fjm_friction_per_rad: float = 0.05
+    fjm_offset_friction: float = 2400.0
     offset_smoothing: float = 2e-5
-    steer_error: float = 0.1
-    tendon_coupling: float = 0.05
-    paper_rig_clearance: float = 0.0
+    steer_error: float = 0.006
+    tendon_coupling: float = 0.003
+    paper_rig_clearance: float = 0.001
     mu_wall: float = 0.3
     k_steer: float = 1.0
     k_contact: float = 4000.0
@@ -75,6 +77,7 @@ class MechanicsParams:
     segment_mass: float = 0.0025
     nt_threshold: float = 0.005
     substeps_per_segment: int = 3
+    extend_substeps: int = 1
     base_speed: float = 0.005
     fjm_speed: float = 0.005
     steer_time: float = 1.0
@@ -115,7 +118,7 @@ class MechanicsParams:
                 kw[key] = str(value)
             elif key == "provenance":
                 kw[key] = dict(value)
-            elif key == "substeps_per_segment":
+            elif key in ("substeps_per_segment", "extend_substeps"):
                 kw[key] = int(value)
             else:
                 if isinstance(value, bool) or not isinstance(value, (int, float)) \

@@ -1,0 +1,93 @@
+"""The paper's trends in the calibrated model (Table II and Sec. V-B of the paper).
+
+These use the packaged, calibrated parameters and the paper channel problem files.
+Numbers quoted from Table II ("Summary of force measurements") are cited at the use.
+"""
+
+from __future__ import annotations
+
+import functools
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from planner.mechanics import load_params, simulate
+from planner.problem import load_problem
+
+ROOT = Path(__file__).resolve().parents[1]
+COLUMNS = ("Tendon", "ES1", "ES2", "ES3", "ES4")
+
+
+@functools.lru_cache(maxsize=None)
+def tables(name: str) -> dict:
+    prob = load_problem(ROOT / "problems" / f"{name}.toml")
+    sb = np.asarray(prob.reference_bends(), float)
+    b, d = np.abs(sb), np.where(sb >= 0, 0.0, math.pi)
+    params = load_params()
+    out = {}
+    for col in COLUMNS:
+        mode = "tdcr" if col == "Tendon" else "fjm"
+        pred = simulate(prob, b, d, mode=mode, strategy=None if mode == "tdcr" else col,
+                        params=params, record_rects=False)
+        assert pred.status == "ok", (name, col, pred.diagnostics)
+        out[col] = pred.forces
+    return out
+
+
+def _max_cell(table) -> float:
+    return max((v for row in table.values() for v in row.values() if v is not None),
+               default=0.0)
+
+
+@pytest.mark.parametrize("scenario,checkpoint,phase", [
+    # Table II: C-Gentle middle, phase II: Tendon 90 +- 16, ES1..ES4 33..35 mN
+    ("c_gentle", "middle", "phase2"),
+    # Table II: S-Sharp middle, phase II: Tendon 418 +- 40, ES1..ES4 103..111 mN
+    ("s_sharp", "middle", "phase2"),
+])
+def test_fjm_assisted_below_tendon_only_where_table2_has_both(scenario, checkpoint, phase):
+    t = tables(scenario)
+    tendon = t["Tendon"][checkpoint][phase]
+    for es in COLUMNS[1:]:
+        assert t[es][checkpoint][phase] < tendon
+
+
+def test_fjm_assisted_peak_below_tendon_only_on_the_given_rows():
+    # Sec. V-B: "our prototype exerts significantly less force on the surroundings than a
+    # standard TDCR"; Table II rows C-Gentle and S-Sharp
+    for scenario in ("c_gentle", "s_sharp"):
+        t = tables(scenario)
+        assert max(_max_cell(t[es]) for es in COLUMNS[1:]) < _max_cell(t["Tendon"])
+
+
+def test_sharp_above_gentle_and_s_above_c_tendon_only():
+    # Sec. V-B: sharp bending is "an extreme scenario to quantify the maximum force";
+    # Table II: the S-Sharp tendon-only forces (up to 418 mN) exceed C-Gentle's (90 mN)
+    peak = {n: _max_cell(tables(n)["Tendon"]) for n in ("c_gentle", "s_sharp")}
+    assert peak["s_sharp"] > peak["c_gentle"]
+
+
+def test_sharp_above_gentle_and_s_above_c_fjm():
+    # Table II: S-Sharp FJM-assisted middle 103..111 mN > C-Gentle 33..35 mN
+    fjm = {n: max(_max_cell(tables(n)[es]) for es in COLUMNS[1:])
+           for n in ("c_gentle", "s_sharp")}
+    assert fjm["s_sharp"] > fjm["c_gentle"]
+
+
+def test_table2_dashes_reproduced():
+    # Table II: "--" (no segment passed) at middle/top in phase I and top in phase II
+    for scenario in ("c_gentle", "s_sharp"):
+        for col, t in tables(scenario).items():
+            assert t["middle"]["phase1"] is None, (scenario, col)
+            assert t["top"]["phase1"] is None and t["top"]["phase2"] is None, (scenario, col)
+            assert t["bottom"]["phase1"] is not None
+            assert t["middle"]["phase2"] is not None and t["top"]["phase3"] is not None
+
+
+def test_bottom_checkpoint_no_touch_for_fjm_as_in_table2():
+    # Table II: C-Gentle and S-Sharp bottom checkpoint, FJM-assisted: NT in every phase
+    for scenario in ("c_gentle", "s_sharp"):
+        for es in COLUMNS[1:]:
+            assert all(v == 0.0 for v in tables(scenario)[es]["bottom"].values())

@@ -352,8 +352,10 @@ class Driver:
         home_first : send a host-internal ``Home`` before a fresh run (default: if the
             schedule does not start with Home).
         progress : callback(Progress) after every completed step.
-        sensor_period_s : poll the checkpoint force sensors this often while streaming
-            and journal non-empty readings as ``sensors`` records (mN); None: never.
+        sensor_period_s : poll the checkpoint force sensors every this many seconds of
+            board time (host period = this x the board's time scale, at least 5 ms; an
+            instantaneous emulator is not sampled) while streaming with a journal, and
+            journal non-empty readings as ``sensors`` records (mN); None: never.
 
         Raises BoardRejectedError (refused command), LinkLostError, BoardResetError,
         JournalError, InterlockViolation (checked before anything moves) or
@@ -518,7 +520,10 @@ class _Execution:
         status_seq = None
         last_sensor_req = 0.0
         self._sensor_seqs: set[int] = set()
-        period = self.sensor_period_s if self.journal is not None else None
+        ts = d.identity.time_scale
+        period = None
+        if self.journal is not None and self.sensor_period_s and ts > 0:
+            period = max(0.005, self.sensor_period_s * ts)   # board time -> host time
         while True:
             if len(self.done) >= self.n and not self.internal and not self.inflight:
                 return
@@ -804,9 +809,11 @@ class _Execution:
                         f" mm but schedule step {self.next_index} expects "
                         f"{self.table[a].to_mm(exp_before.positions[a]):.3f} mm: the robot was "
                         "moved outside this execution; home it and start again.")
-            # restore the vacuum state the schedule expects (watchdog/reset jam everything)
+            # restore the vacuum state the schedule expects (watchdog/reset jam everything);
+            # an FJM the next step jams anyway is left jammed (no needless release)
+            nxt = self.schedule[self.next_index]
             for k in range(1, N_FJMS + 1):
-                want = exp_before.jammed[k]
+                want = exp_before.jammed[k] or (isinstance(nxt, Jam) and nxt.fjm == k)
                 have = bool(st.target_jammed_mask >> (k - 1) & 1)
                 if want != have:
                     self.internal.append(Jam(k) if want else Release(k))

@@ -250,6 +250,7 @@ class Emulator:
         self._running = False
         self.log: list[dict] = []                  # executed-command log
         self.vac_log: list[dict] = []              # every vacuum switch and its cause
+        self._evseq = 0                            # orders log and vac_log entries
         self.watchdog_trips: list[dict] = []       # {'last_rx': t, 'trip': t}
         self.resets: list[dict] = []
         self.rx_bad_frames = 0
@@ -383,10 +384,10 @@ class Emulator:
                 out.append(f"final positions {snap_pos} != expected {states[-1].positions}")
             if snap_jam != states[-1].jammed:
                 out.append(f"final vacuum {snap_jam} != expected {states[-1].jammed}")
-        # releases: merge the two logs by time
+        # releases: merge the two logs in event order (times may tie)
         sched_vac: dict[int, bool] = {}
-        events = sorted([(e["t"], 0, e) for e in log if e["event"] == "done"]
-                        + [(v["t"], 1, v) for v in vac], key=lambda x: (x[0], x[1]))
+        events = sorted([(e["seq"], 0, e) for e in log if e["event"] == "done"]
+                        + [(v["seq"], 1, v) for v in vac], key=lambda x: x[0])
         for _, kind, e in events:
             if kind == 0:
                 if e["tag"] != P.NO_TAG and e["tag"] < n:
@@ -407,8 +408,8 @@ class Emulator:
                     out.append(f"FJM {k} released by step {tag} ({c}), which is no release")
             elif sched_vac.get(k, False):
                 # an internal release when the schedule had it jammed: only the initial Home
-                if any(x["tag"] != P.NO_TAG for x in log if x["t"] < e["t"]):
-                    out.append(f"FJM {k} released by a host-internal command at t={e['t']:.3f}"
+                if any(x["tag"] != P.NO_TAG for x in log if x["seq"] < e["seq"]):
+                    out.append(f"FJM {k} released by a host-internal command at t={e['t']:.6f}"
                                " while the schedule had it jammed")
         return out
 
@@ -447,8 +448,10 @@ class Emulator:
         if not cold:
             for k in self._jammed:
                 if not self._jammed[k]:
+                    self._evseq += 1
                     self.vac_log.append({"t": now, "fjm": k, "jam": True, "cause": "boot",
-                                         "boot_id": bid, "tag": None, "cmd_id": None})
+                                         "boot_id": bid, "tag": None, "cmd_id": None,
+                                         "seq": self._evseq})
         self._planned = self._machine_state()
         self._armed = False
         self._last_rx = now
@@ -805,8 +808,10 @@ class Emulator:
         return out
 
     def _log(self, e: _Exec, event: str, now: float) -> None:
+        self._evseq += 1
         self.log.append({"boot_id": self._boot_id, "run_id": self._run_id, "cmd_id": e.cmd_id,
-                         "tag": e.tag, "op": e.cmd.to_json(), "event": event, "t": now})
+                         "tag": e.tag, "op": e.cmd.to_json(), "event": event, "t": now,
+                         "seq": self._evseq})
 
     def _freeze(self, now: float, event: str) -> None:
         """Stop the motors where they are (abort the executing command)."""
@@ -822,8 +827,9 @@ class Emulator:
     def _vac(self, k: int, jam: bool, now: float, cause: str, e: _Exec | None = None) -> None:
         self._vac_target[k] = jam
         self._vac_done[k] = now + self._vac_time()
+        self._evseq += 1
         self.vac_log.append({"t": now, "fjm": k, "jam": jam, "cause": cause,
-                             "boot_id": self._boot_id,
+                             "boot_id": self._boot_id, "seq": self._evseq,
                              "tag": e.tag if e else None, "cmd_id": e.cmd_id if e else None})
 
     def _jam_all(self, now: float, cause: str) -> None:

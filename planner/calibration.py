@@ -194,6 +194,61 @@ def provenance(cost, hist, names) -> dict:
             "date": time.strftime("%Y-%m-%d")}
 
 
+def trend_report(rows) -> list[str]:
+    """Markdown lines: the paper's trends checked on the model's cells (Sec. V-B)."""
+    by = {}
+    for r in rows:
+        by.setdefault((r["scenario"], r["checkpoint"], r["phase"]), {})[r["column"]] = r
+    lines = ["", "## Trends (Sec. V-B)", "",
+             "| scenario | checkpoint | phase | paper: FJM < tendon | model tendon | model "
+             "ES1..ES4 | FJM < tendon | ES spread (max-min)/mean |",
+             "|---|---|---|---|---|---|---|---|"]
+    for (sc, cp, ph), cols in by.items():
+        t = cols["Tendon"]
+        es = [cols[c] for c in COLUMNS[1:]]
+        if not isinstance(t["paper"], dict):
+            continue
+        vt = t["model_mN"] or 0.0
+        ve = [e["model_mN"] or 0.0 for e in es]
+        spread = (max(ve) - min(ve)) / (sum(ve) / len(ve)) if sum(ve) > 0 else 0.0
+        lines.append(f"| {sc} | {cp} | {ph[-1]} | yes | {vt:.0f} | "
+                     f"{' / '.join(f'{v:.0f}' for v in ve)} | "
+                     f"{'yes' if all(v < vt for v in ve) else 'no'} | {spread:.2f} |")
+    return lines
+
+
+def lambda_report(params, problems_dir=None) -> list[str]:
+    """Markdown lines: lambda_FTL after a 4-segment extension on the C, S and spiral
+    channels (Sec. V-A: the paper measured 0.09-0.2), for the model and for an ideal
+    follow-the-leader body (no compliance, no friction, exact steering), which shows the
+    floor the rectangle silhouette and the straight advance of each new head give."""
+    from .mechanics import simulate
+    from .problem import load_problem
+    ideal = params.with_values(k_jammed=50.0, k_body=1e-4, steer_error=0.0,
+                               fjm_friction_per_rad=0.0, fjm_offset_friction=0.0,
+                               tendon_coupling=0.0, k_steer=100.0, mu_wall=0.0)
+    lines = ["", "## Shape conservation: lambda_FTL after 4 segments (Sec. V-A, Fig. 3 D)", "",
+             "| channel | model | ideal FTL body | paper range |", "|---|---|---|---|"]
+    for name in ("c_gentle.toml", "s_sharp.toml", "spiral_sharp.toml"):
+        try:
+            prob = load_problem(resolve_problem(f"problems/{name}", problems_dir))
+        except BadInputError:
+            continue
+        sb = np.asarray(prob.reference_bends(), float)
+        b, d = np.abs(sb), np.where(sb >= 0, 0.0, math.pi)
+        lam = simulate(prob, b, d, params=params).metrics["lambda_ftl"]
+        lam0 = simulate(prob, b, d, params=ideal).metrics["lambda_ftl"]
+        lines.append(f"| {prob.name} | {lam:.3f} | {lam0:.3f} | 0.09-0.2 |")
+    lines += ["", "The ideal column is a body that keeps its jammed shape exactly and is steered "
+              "without error: its lambda_FTL is not zero because each new head advances "
+              "straight before it is steered (Fig. 1 A2, steps 2-3) and the rigid 15 mm "
+              "segments' corners sweep the bends; the model adds its compliance on top.  The "
+              "spiral's last joints bend 12-15 deg, so its straight-advance wedges (and "
+              "lambda_FTL) are larger than the paper's 0.2; the paper's spiral (Fig. 3 D3) is "
+              "not dimensioned, ours bends 5-15 deg (problems/spiral_sharp.toml)."]
+    return lines
+
+
 def _fmt_cell(cell) -> str:
     if isinstance(cell, dict):
         return f"{cell['mean_mN']:.0f} ± {cell['sd_mN']:.0f}"
@@ -239,6 +294,24 @@ def render_markdown(rows, params, cost, extra_lines=()) -> str:
         elif r["paper"] == "NT":
             n_nt += 1
             n_nt_ok += bool(r["within_sd"])
+    lines += ["", "## Reading the fit", "",
+              "- The objective is the sum over the given cells of (ln((model+2)/(paper+2)) / "
+              "ln 1.25)^2 for numbers and (model / 10 mN)^2 for NT cells; NT = a segment "
+              "mean below 5 mN (assumed sensor floor).",
+              "- Structural misses (no parameter value fixes them): in the model a "
+              "straight-rest tendon-only body in the S channel leans on the walls at the two "
+              "bends and the exit, not in the straight lead-in (bottom ring) nor at the "
+              "inflection once the tip has passed the top, so the S-Sharp tendon-only bottom "
+              "cells (129-249 mN) and middle phase III (340 mN) come out NT; and the "
+              "tendon-only body pushes on the top ring as it leaves the last bend, where "
+              "Table II has NT (C-Gentle) or 45 mN (S-Sharp).  The paper's rig between its "
+              "rings is not documented (the fitted `paper_rig_clearance` widens the pathway "
+              "beyond the 20 mm rings); a rig where the rings are the only supports would "
+              "load them differently.",
+              "- The in-plane lever arms of the four FJM channels (+-2.8 mm) make the "
+              "friction couples depend on which FJM is extended, so ES1..ES4 differ more "
+              "than the paper's few percent where the offset friction above 10 deg is large "
+              "(S-Sharp)."]
     lines += ["", "## Summary", "",
               f"- numeric cells within ±1 sd: {n_sd} / {n_num}",
               f"- numeric cells within a factor 1.5: {n_15} / {n_num}",

@@ -25,6 +25,8 @@ import numpy as np
 _EPS = 1e-15
 #: Finite-difference step for normals, m.
 _FD_H = 1e-7
+#: How far a checkpoint ring reaches beyond the tube wall around it, m.
+RING_WALL = 0.002
 #: Capsule axis sampling spacing for clearance, m (0.5 mm), refined around the minimum.
 CLEARANCE_DS = 0.0005
 
@@ -81,11 +83,19 @@ class GeometryCache:
         self.meshes = {id(ob): MeshSDF(ob.triangles, ob.name) for ob in self.obstacles
                        if ob.kind == "mesh"}
         # checkpoint rings are material only where they are narrower than the free space
-        # around their centre; a ring flush with the tube wall is not modelled
+        # around their centre; a ring flush with the tube wall is not modelled.  A ring is
+        # an annulus reaching RING_WALL beyond the farthest tube wall around its centre
+        # (not unbounded: its plane would cut every other part of the route it crosses)
         rings = []
+        r_tube = max([max(p.r0, p.r1) for p in self.pieces] + [0.0])
         for cp in problem.checkpoints:
-            if cp.inner_radius < float(self.signed_distance(cp.position)[0]) - 1e-6:
-                rings.append(_ring_solid(cp))
+            free = float(self.signed_distance(cp.position)[0])
+            if cp.inner_radius < free - 1e-6:
+                off = 0.0
+                if math.isfinite(cp.s):
+                    on_route, _ = problem.point_at(cp.s)
+                    off = float(np.linalg.norm(on_route[0] - cp.position))
+                rings.append(_ring_solid(cp, max(free, r_tube + off) + RING_WALL))
         self.rings = tuple(rings)
         self.obstacles = self.obstacles + self.rings
 
@@ -184,14 +194,16 @@ class GeometryCache:
         return np.argmax(self.piece_distances(p), axis=1)
 
 
-def _ring_solid(cp):
+def _ring_solid(cp, outer_radius=math.inf):
+    """The material of checkpoint ring ``cp``: an annulus from its inner radius to
+    ``outer_radius`` (m), ``cp.thickness`` thick along its axis."""
     from .problem import Obstacle, _perp_reference
 
     z = np.asarray(cp.axis, dtype=float)
     x = _perp_reference(z)
     return Obstacle("ring", f"checkpoint {cp.name}", center=np.asarray(cp.position, dtype=float),
                     rotation=np.column_stack([x, np.cross(z, x), z]), radius=cp.inner_radius,
-                    half_length=0.5 * cp.thickness)
+                    half_length=0.5 * cp.thickness, outer_radius=float(outer_radius))
 
 
 def _box2(qx, qy):
@@ -222,8 +234,9 @@ def _solid_sdf(s, p: np.ndarray) -> np.ndarray:
     rho = np.hypot(loc[:, 0], loc[:, 1])
     if kind == "cylinder":
         return _box2(rho - s.radius, np.abs(loc[:, 2]) - s.half_length)
-    if kind == "ring":   # material: rho >= inner radius, |z| <= half thickness
-        return _box2(s.radius - rho, np.abs(loc[:, 2]) - s.half_length)
+    if kind == "ring":   # material: inner radius <= rho <= outer radius, |z| <= half thickness
+        return _box2(np.maximum(s.radius - rho, rho - s.outer_radius),
+                     np.abs(loc[:, 2]) - s.half_length)
     raise ValueError(f"unknown solid kind {kind!r}")
 
 
@@ -487,7 +500,10 @@ def casadi_tube_distance(problem, p, piece_index: int):
         z = ca.dot(rel, ca.DM(np.cross(pr.u, pr.v).tolist()))
         rho = ca.sqrt(x * x + y * y + eps2)
         dist = ca.sqrt((rho - pr.R) ** 2 + z * z + eps2)
-        t = ca.atan2(y, x) / pr.phi
+        # angle from the arc's start in (phi/2 - pi, phi/2 + pi]: measured from the arc's
+        # midpoint, so arcs beyond 180 deg do not wrap to negative angles
+        cm, sm = math.cos(0.5 * pr.phi), math.sin(0.5 * pr.phi)
+        t = (0.5 * pr.phi + ca.atan2(y * cm - x * sm, x * cm + y * sm)) / pr.phi
     if pr.r1 == pr.r0:
         return pr.r0 - dist
     radius = pr.r0 + ca.fmin(ca.fmax(t, 0.0), 1.0) * (pr.r1 - pr.r0)

@@ -901,8 +901,15 @@ class ChainNLP:
         success = False
         delta = float(trust) if seq else None
         merit = self._true_merit(x, P_reg, fpar) if seq else None
+        start_feasible = True
         if seq:
             fm.mu = self.mu0
+            # a start projected onto a new partition is usually infeasible (tip, walls):
+            # the first feasible solve is then accepted whatever its merit
+            p = np.concatenate([P_reg.reshape(-1, order="F"), np.ravel(fpar)])
+            g0 = np.asarray(self._eval(x=x, p=p)["g"]).ravel()
+            start_feasible = not self._violations(x, g0, *self._bounds(partition, lb, ub),
+                                                  skip=("epi",))
         outer_done = 0
         for _outer in range(max_outer if seq else 1):
             outer_done += 1
@@ -913,7 +920,9 @@ class ChainNLP:
                 p = np.concatenate([P_t.reshape(-1, order="F"), np.ravel(fpar)])
                 out = self._eval(x=x_try, p=p)
                 x_try[-1] = float(np.max(np.asarray(out["f"]))) if self.K else 0.0
-                lbx, ubx, lbg, ubg = self._bounds(partition, lb_t, ub_t, center=b0, radius=delta)
+                # no trust region until the iterate is feasible (restoration step)
+                lbx, ubx, lbg, ubg = self._bounds(partition, lb_t, ub_t, center=b0,
+                                                  radius=delta if start_feasible else None)
                 solver, _ = self._solver(warm)
                 t0 = time.perf_counter()
                 sol = solver(x0=x_try, p=p, lbx=lbx, ubx=ubx, lbg=lbg, ubg=ubg)
@@ -946,15 +955,18 @@ class ChainNLP:
             step = float(np.max(np.abs(b_new - b0))) if b_new.size else 0.0
             pred_red = merit - pred
             act_red = merit - new_merit
-            if act_red >= 0.1 * max(pred_red, 0.0) and act_red >= -1e-9:
+            if not start_feasible or (act_red >= 0.1 * max(pred_red, 0.0)
+                                      and act_red >= -1e-9):
+                restored = not start_feasible
+                start_feasible = True
                 x, P_reg, lb, ub, key = x_try, P_t, lb_t, ub_t, key_t
                 merit = new_merit
                 b0 = b_new
-                if pred_red > 0 and act_red > 0.75 * pred_red:
+                if not restored and pred_red > 0 and act_red > 0.75 * pred_red:
                     fm.mu = max(fm.mu / 3.0, 1.0)
                     if step > 0.9 * delta:
                         delta = min(2 * delta, self.lim)
-                if pred_red < self.tol_merit or step < 1e-5:
+                if not restored and (pred_red < self.tol_merit or step < 1e-5):
                     break
                 fpar = fm.values(b0, partition, strategy)
             else:

@@ -228,6 +228,8 @@ def plan_from_search(problem, result) -> dict:
         "candidates": int(d.get("candidates", 0)),
         "restarts": int(d.get("restarts", 0)),
     }
+    if "approach_error_deg" in d:
+        search["approach_error_deg"] = round(float(d["approach_error_deg"]), 4)
     return {
         "format": FORMAT,
         "robot": problem.robot.to_mm_dict(),

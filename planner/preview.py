@@ -1002,8 +1002,8 @@ def _polyline_length(p: np.ndarray) -> float:
 
 
 def animate_plan(plan: Mapping, problem, path: str | os.PathLike, *, states=None,
-                 fps: int = 6, frames_per_cycle: int = 4, max_frames: int = 60,
-                 dpi: int = 80) -> FigureManifest:
+                 fps: int = 5, frames_per_cycle: int = 4, max_frames: int = 36,
+                 dpi: int = 72) -> FigureManifest:
     """Write a GIF of the plan's FTL cycles with the swept area (paper Fig. 3 D).
 
     Each frame shows the body (grey) and the area swept so far outside the current
@@ -1293,9 +1293,6 @@ def save_report(traces, path: str | os.PathLike, *, dpi: int = 110, **kwargs) ->
     atomic_savefig(fig, path, dpi=dpi, bbox_inches="tight", pad_inches=0.15)
     return manifest
 
-
-def _nan_to_none(x):
-    return None if x is None or (isinstance(x, float) and math.isnan(x)) else x
 
 
 # --------------------------------------------------------------------------- benchmarks

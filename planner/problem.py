@@ -19,6 +19,7 @@ import difflib
 import hashlib
 import json
 import math
+import os
 import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -27,7 +28,7 @@ import numpy as np
 
 from . import units
 from .errors import ProblemFileError
-from .robot import RobotSpec
+from .robot import RobotSpec, _is_number, _show
 
 FORMAT = "jsnake-problem/1"
 #: Package-relative name of the JSON Schema of problem files (see :func:`schema`).
@@ -38,6 +39,8 @@ SAMPLE_DS = 0.0005
 MAX_MM = 10000.0
 #: Largest robot.segment_count a problem file may ask for.
 MAX_SEGMENTS = 1000
+#: Largest mesh file the loader reads, bytes (ASCII STL: roughly 40000 triangles).
+MAX_MESH_BYTES = 10_000_000
 _EPS = 1e-12
 
 
@@ -174,6 +177,8 @@ class Solid:
     polygon : (P, 2) m, prism outline in the local x-y plane (the prism spans
         ``center +- half_length`` along local z).
     source : the mesh file path, for messages.
+    outer_radius : m, ring only: the annulus is material from ``radius`` to
+        ``outer_radius`` (a little beyond the tube wall; ``inf`` = unbounded).
     """
 
     kind: str
@@ -188,6 +193,7 @@ class Solid:
     triangles: np.ndarray | None = None
     polygon: np.ndarray | None = None
     source: str | None = None
+    outer_radius: float = math.inf
 
 
 class Chamber(Solid):
@@ -316,6 +322,8 @@ class Problem:
 
 # ============================================================================ validation helpers
 _REQUIRED = object()
+#: What-to-do sentence of a message that has no more specific advice.
+_FIX_HINT = "Fix that field in the file (the format is described in docs/problem-format.md)."
 
 
 class _Ctx:
@@ -326,25 +334,12 @@ class _Ctx:
         self.dim = 3
 
     def fail(self, path: str, found, expected: str, hint: str = ""):
-        msg = f"{self.name}: field '{path}' is {found}, expected {expected}."
-        if hint:
-            msg += " " + hint
+        msg = f"{self.name}: field '{path}' is {found}, expected {expected}. "
+        msg += hint or _FIX_HINT
         raise ProblemFileError(msg, file=self.file, field=path)
 
     def fail_msg(self, path: str, msg: str):
         raise ProblemFileError(f"{self.name}: field '{path}': {msg}", file=self.file, field=path)
-
-
-def _show(v) -> str:
-    """A short description of a found value: repr (truncated) and type name."""
-    tname = {"dict": "table", "list": "array", "str": "string", "int": "integer",
-             "float": "float", "bool": "boolean"}.get(type(v).__name__, type(v).__name__)
-    text = repr(v)
-    if isinstance(v, dict):
-        text = "{" + ", ".join(list(v)[:4]) + (", ..." if len(v) > 4 else "") + "}"
-    if len(text) > 60:
-        text = text[:57] + "..."
-    return f"{text} ({tname})"
 
 
 def _join(path: str, key) -> str:
@@ -402,7 +397,7 @@ class _Table:
         v = self.raw(key, default, exp)
         if v is default and default is not _REQUIRED:
             return v
-        if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
+        if not _is_number(v):
             self.ctx.fail(self.p(key), _show(v), exp)
         if (positive and not v > 0) or (nonneg and v < 0) or (lo is not None and v < lo) or (
                 hi is not None and v > hi):
@@ -435,7 +430,7 @@ class _Table:
 
     def vec(self, key, default=_REQUIRED, *, unit=False, mm=True):
         """A position (mm -> m) or a direction (unit=True, normalised) as a (3,) array."""
-        return _vec(self.ctx, self.p(key), self.raw(key, default, _vec_expected(self.ctx, unit)),
+        return _vec(self.ctx, self.p(key), self.raw(key, default, _vec_expected(self.ctx, unit, mm)),
                     unit=unit, mm=mm, default=default)
 
     def table(self, key, known, default=_REQUIRED):
@@ -456,9 +451,9 @@ class _Table:
         return v
 
 
-def _vec_expected(ctx, unit):
+def _vec_expected(ctx, unit, mm=True):
     n = "2 or 3" if ctx.dim == 2 else "3"
-    what = "a direction" if unit else "a position in mm"
+    what = "a direction" if unit else "a position in mm" if mm else "a vector in m/s^2"
     extra = " with z = 0" if ctx.dim == 2 else ""
     return f"{what}: an array of {n} numbers{extra}"
 
@@ -466,11 +461,10 @@ def _vec_expected(ctx, unit):
 def _vec(ctx, path, v, *, unit=False, mm=True, default=_REQUIRED):
     if v is default and default is not _REQUIRED:
         return v
-    exp = _vec_expected(ctx, unit)
+    exp = _vec_expected(ctx, unit, mm)
     ok_len = (2, 3) if ctx.dim == 2 else (3,)
     if (not isinstance(v, list) or len(v) not in ok_len or not all(
-            isinstance(x, (int, float)) and not isinstance(x, bool) and math.isfinite(x)
-            and abs(x) <= MAX_MM for x in v)):
+            _is_number(x) and abs(x) <= MAX_MM for x in v)):
         ctx.fail(path, _show(v), exp + (f" (each within +-{MAX_MM:g})" if mm and not unit
                                          else ""))
     a = np.zeros(3)
@@ -703,7 +697,7 @@ def _build_polyline(ctx, tb: _Table, st: _State, prims, robot, path, ci, pi):
         radii = []
         for k, d in enumerate(dr):
             p = _join(tb.p("inner_diameters_mm"), k)
-            if (isinstance(d, bool) or not isinstance(d, (int, float)) or not 0 < d <= MAX_MM):
+            if not _is_number(d) or not 0 < d <= MAX_MM:
                 ctx.fail(p, _show(d), f"a positive number up to {MAX_MM:g} (mm)")
             _check_diameter(ctx, p, units.mm_to_m(float(d)), robot)
             radii.append(0.5 * units.mm_to_m(float(d)))
@@ -871,8 +865,7 @@ def _build_solid(ctx, raw, path, cls, allowed):
         size = tb.raw("size_mm", expected="an array of sizes in mm")
         okn = (2, 3) if ctx.dim == 2 else (3,)
         if (not isinstance(size, list) or len(size) not in okn or not all(
-                isinstance(x, (int, float)) and not isinstance(x, bool) and 0 < x <= MAX_MM
-                for x in size)):
+                _is_number(x) and 0 < x <= MAX_MM for x in size)):
             ctx.fail(tb.p("size_mm"), _show(size),
                      f"an array of {' or '.join(map(str, okn))} positive sizes in mm "
                      "(full edge lengths along the box's local x, y, z)")
@@ -895,7 +888,14 @@ def _build_solid(ctx, raw, path, cls, allowed):
     scale = tb.num("scale", 1.0, positive=True, unit="mesh units to mm")
     offset = tb.vec("position_mm", None)
     p = Path(fname)
-    if not p.is_absolute() and ctx.base_dir is not None:
+    if ctx.base_dir is not None:
+        # a problem file must be self-contained: its meshes live beside it (the problem's
+        # sha256 covers the file only, so a mesh elsewhere could change unnoticed)
+        if p.is_absolute() or os.path.normpath(fname).split(os.sep)[0] == os.pardir:
+            ctx.fail(tb.p("file"), f"'{fname}'", "a path relative to the problem file that "
+                     "stays inside its directory (e.g. \"meshes/part.stl\")",
+                     "Copy the mesh next to the problem file (or below it) and give that "
+                     "relative path, so the problem is self-contained.")
         p = ctx.base_dir / p
     tris = _read_mesh(ctx, tb.p("file"), p)
     tris = units.mm_to_m(tris * scale)
@@ -915,8 +915,7 @@ def _build_prism(ctx, tb: _Table, cls, name):
     raw = tb.raw("polygon_mm", expected="an array of [x, y] points in mm")
     ok = isinstance(raw, list) and len(raw) >= 3 and all(
         isinstance(q, list) and len(q) == 2 and all(
-            isinstance(x, (int, float)) and not isinstance(x, bool) and math.isfinite(x)
-            and abs(x) <= MAX_MM for x in q) for q in raw)
+            _is_number(x) and abs(x) <= MAX_MM for x in q) for q in raw)
     if not ok:
         ctx.fail(tb.p("polygon_mm"), _show(raw), "an array of at least 3 [x, y] points in mm "
                  "(the outline in the prism's local x-y plane)")
@@ -928,8 +927,7 @@ def _build_prism(ctx, tb: _Table, cls, name):
     if tb.has("z_range_mm"):
         zr = tb.raw("z_range_mm")
         if (not isinstance(zr, list) or len(zr) != 2 or not all(
-                isinstance(x, (int, float)) and not isinstance(x, bool) and abs(x) <= MAX_MM
-                for x in zr) or not zr[1] > zr[0]):
+                _is_number(x) and abs(x) <= MAX_MM for x in zr) or not zr[1] > zr[0]):
             ctx.fail(tb.p("z_range_mm"), _show(zr), "[z_min, z_max] in mm with z_max > z_min")
         z0, z1 = (units.mm_to_m(float(x)) for x in zr)
     elif ctx.dim == 2:
@@ -945,11 +943,32 @@ def _build_prism(ctx, tb: _Table, cls, name):
                polygon=poly, half_length=0.5 * (z1 - z0))
 
 
+def _mesh_coords(parts) -> list[float]:
+    """Three finite coordinates from an STL 'vertex x y z' or OBJ 'v x y z' line."""
+    xyz = [float(x) for x in parts[1:4]]
+    if len(xyz) != 3 or not all(math.isfinite(x) for x in xyz):
+        raise ValueError(f"bad vertex line {' '.join(parts)!r}")
+    return xyz
+
+
 def _read_mesh(ctx, path, p: Path) -> np.ndarray:
     """Read an ASCII STL or OBJ file into (T, 3, 3) triangles (file units)."""
-    if not p.is_file():
-        ctx.fail(path, f"'{p}' (no such file)", "a path to an ASCII STL or OBJ mesh, relative "
-                 "to the problem file")
+    expected = "a path to an ASCII STL or OBJ mesh, relative to the problem file"
+    try:
+        is_file = p.is_file()
+        exists = is_file or p.exists()
+    except OSError as exc:                      # e.g. a symlink loop (ELOOP)
+        ctx.fail(path, f"'{p}' ({exc.strerror or exc})", expected)
+    if not exists:
+        what = "a broken or looping symlink" if p.is_symlink() else "no such file"
+        ctx.fail(path, f"'{p}' ({what})", expected)
+    if not is_file:
+        ctx.fail(path, f"'{p}' (a directory or special file, not a regular file)", expected)
+    if p.stat().st_size > MAX_MESH_BYTES:
+        ctx.fail(path, f"'{p}' ({p.stat().st_size / 1e6:.0f} MB)",
+                 f"a mesh file of at most {MAX_MESH_BYTES / 1e6:.0f} MB",
+                 "Signed distances to meshes are brute force over triangles: decimate the "
+                 "mesh or model the part with box/cylinder/prism solids.")
     try:
         text = p.read_text(encoding="utf-8", errors="strict")
     except (OSError, UnicodeDecodeError):
@@ -964,10 +983,12 @@ def _read_mesh(ctx, path, p: Path) -> np.ndarray:
                 if not parts:
                     continue
                 if parts[0] == "v":
-                    verts.append([float(x) for x in parts[1:4]])
+                    verts.append(_mesh_coords(parts))
                 elif parts[0] == "f":
                     idx = [int(x.split("/")[0]) for x in parts[1:]]
                     idx = [i - 1 if i > 0 else len(verts) + i for i in idx]
+                    if any(not 0 <= i < len(verts) for i in idx):
+                        raise IndexError("face index out of range")
                     for k in range(1, len(idx) - 1):     # fan triangulation
                         tris.append([verts[idx[0]], verts[idx[k]], verts[idx[k + 1]]])
         else:
@@ -975,12 +996,12 @@ def _read_mesh(ctx, path, p: Path) -> np.ndarray:
             for line in text.splitlines():
                 parts = line.split()
                 if parts and parts[0] == "vertex":
-                    cur.append([float(x) for x in parts[1:4]])
+                    cur.append(_mesh_coords(parts))
                     if len(cur) == 3:
                         tris.append(cur)
                         cur = []
-    except (ValueError, IndexError):
-        ctx.fail(path, f"'{p}' (unparseable)", "a valid ASCII STL or OBJ mesh")
+    except (ValueError, IndexError) as exc:
+        ctx.fail(path, f"'{p}' (unparseable: {str(exc)[:80]})", "a valid ASCII STL or OBJ mesh")
     if len(tris) < 4:
         ctx.fail(path, f"'{p}' with {len(tris)} triangles", "a closed triangle mesh (>= 4 "
                  "triangles) in ASCII STL or OBJ")
@@ -1192,9 +1213,9 @@ def _parse_reference(ctx, tb: _Table, robot: RobotSpec):
     def nums(key):
         v = tb.raw(key, expected=f"an array of {n} numbers (deg)")
         if (not isinstance(v, list) or len(v) != n or not all(
-                isinstance(x, (int, float)) and not isinstance(x, bool) for x in v)):
-            ctx.fail(tb.p(key), _show(v), f"an array of {n} numbers in degrees (one per "
-                     "segment slot, robot.segment_count)")
+                _is_number(x) and abs(x) <= 360.0 for x in v)):
+            ctx.fail(tb.p(key), _show(v), f"an array of {n} numbers in degrees (finite, "
+                     "within +-360; one per segment slot, robot.segment_count)")
         return units.deg_to_rad(np.array(v, dtype=float))
 
     limit = units.rad_to_deg(robot.bend_limit_max)

@@ -221,21 +221,51 @@ def _to_file(v, kind):
     return float(v)
 
 
+def _is_number(v) -> bool:
+    """True for a finite int or float (not a bool).  Guards ``math.isfinite`` against
+    TOML integers too large for a float (``1000...0`` with 400 digits raised
+    OverflowError, a traceback instead of a message)."""
+    if isinstance(v, bool) or not isinstance(v, (int, float)):
+        return False
+    try:
+        return math.isfinite(v)
+    except OverflowError:
+        return False
+
+
+def _show(v) -> str:
+    """A short description of a value found in a file: repr (truncated to 60 characters)
+    and its TOML type name, e.g. ``'15' (string)``."""
+    tname = {"dict": "table", "list": "array", "str": "string", "int": "integer",
+             "float": "float", "bool": "boolean"}.get(type(v).__name__, type(v).__name__)
+    if isinstance(v, dict):
+        text = "{" + ", ".join(map(str, list(v)[:4])) + (", ..." if len(v) > 4 else "") + "}"
+    elif isinstance(v, int) and not isinstance(v, bool) and abs(v) > 10 ** 15:
+        text = f"{float(v):.3e}" if _is_number(v) else f"an integer of {len(str(abs(v)))} digits"
+    else:
+        text = repr(v)
+    if len(text) > 60:
+        text = text[:57] + "..."
+    return f"{text} ({tname})"
+
+
 def _from_file(v, kind, *, file, field):
     def bad(expected):
         raise ProblemFileError(
-            f"{file or 'input'}: field '{field}' is {v!r} ({type(v).__name__}), expected "
-            f"{expected}.", file=file, field=field)
+            f"{file or 'input'}: field '{field}' is {_show(v)}, expected {expected}. "
+            "See docs/conventions.md for what each robot parameter means.",
+            file=file, field=field)
     if kind == "int":
         if isinstance(v, bool) or not isinstance(v, int):
             bad("an integer")
+        if not 0 < v <= 10 ** 6:
+            bad("an integer between 1 and 1000000")
         return v
     if kind == "rads":
-        if not isinstance(v, list) or not all(
-                isinstance(x, (int, float)) and not isinstance(x, bool) for x in v):
-            bad("a list of numbers (degrees)")
+        if not isinstance(v, list) or not all(_is_number(x) for x in v):
+            bad("a list of finite numbers (degrees)")
         return tuple(units.deg_to_rad(float(x)) for x in v)
-    if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
+    if not _is_number(v):
         bad("a finite number")
     if kind == "m":
         return units.mm_to_m(float(v))

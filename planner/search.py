@@ -46,8 +46,10 @@ the tip by several mm, more than the 2 mm goal tolerance.
 one).  A bounded Levenberg-Marquardt refinement then moves the bends (kept within the
 limit) to put the tip within ``0.5 tol`` and pushes every axis sample towards
 ``CENTRE_CLEARANCE`` of clearance beyond the margin (squared deficits, so the worst
-samples dominate: where the channel is narrow the body is pulled to the middle); a step
-is accepted only if the exact clearance does not go below the margin.  Finally
+samples dominate: where the channel is narrow the body is pulled to the middle) and, if
+the goal gives an ``approach`` direction, turns the tip towards it (soft: gastric_3d's
+approach error went from 18 deg to 4-11 deg, borescope_3d's to 0.5-3 deg); a step is
+accepted only if the exact clearance does not go below the margin.  Finally
 :func:`verify_path` checks the result *exactly* with :mod:`planner.kinematics` and
 :mod:`planner.geometry`.  If the check fails the search continues (same tree); a path
 that fails the check is never returned as exact.  After ``RESTART_PROPAGATIONS``
@@ -131,17 +133,20 @@ CENTRE_CLEARANCE = 0.003
 #: refinement's centring residuals
 AXIS_SAMPLES = 16
 REFINE_SAMPLES = 8
+#: weight of the optional goal.approach direction in the refinement: a unit-vector error
+#: of APPROACH_SCALE (~3 deg) costs as much as 0.1 x the goal tolerance at the tip
+APPROACH_SCALE = 0.05
 #: the OMPL goal region: tip within max(COARSE_FACTOR * tol, COARSE_MIN) of the goal
 COARSE_FACTOR = 3.0
 COARSE_MIN = 0.006
 #: control u in [-1, 1] -> deviation DEVIATION * lim * u^3 from the pursuit bend
-DEVIATION = float(os.environ.get("JSNAKE_DEVIATION", "2.0"))
+DEVIATION = 2.0
 #: a fresh tree (restart) after this many propagations without a verified path; doubles
 RESTART_PROPAGATIONS_2D = 3000
 RESTART_PROPAGATIONS_3D = 3000
 #: a control is applied for 1..MAX_CONTROL_STEPS consecutive joints
-MAX_CONTROL_STEPS = int(os.environ.get("JSNAKE_MAX_STEPS", "8"))
-GOAL_BIAS = float(os.environ.get("JSNAKE_GOAL_BIAS", "0.1"))
+MAX_CONTROL_STEPS = 8
+GOAL_BIAS = 0.1   # RRT only
 #: heading and slot-count scales in the OMPL state (see the module docstring)
 SLOT_SCALE = 0.001
 
@@ -472,12 +477,21 @@ def diagnose(problem) -> list[str]:
     #    reported is twice the largest signed distance in the cross-section (ignore the
     #    entry point, checked above, and the last body radius before the goal, which the
     #    goal check covers)
+    #    Only inside tubes: within a body diameter of a chamber the body may go around, so
+    #    a cross-section proves nothing there (and neither does one not closed by walls).
     zone = (s > rb) & (s < s[-1] - rb)
+    if problem.chambers:
+        from .geometry import _solid_sdf
+
+        near_ch = np.zeros(len(pts), dtype=bool)
+        for ch in problem.chambers:
+            near_ch |= _solid_sdf(ch, pts) < 2 * need
+        zone &= ~near_ch
     cand = np.nonzero(zone & (sd < need))[0]
     if len(cand):
-        best = _cross_section_max(problem, pts[cand], tan[cand])
+        best, closed = _cross_section_max(problem, pts[cand], tan[cand])
         width = 2 * best
-        bad = width < spec.diameter + 2 * m
+        bad = (width < spec.diameter + 2 * m) & closed
         if bad.any():
             k = int(np.argmin(np.where(bad, width, np.inf)))
             wk = float(width[k])
@@ -520,8 +534,13 @@ def diagnose(problem) -> list[str]:
 
     n = spec.segment_count
     reach = n * spec.segment_length + (n - 1) * float(joint_gap(spec, lim))
-    slack = max(0.0, float(np.min(sd)) - need) if len(sd) else 0.0
-    saving = sum(2 * slack * math.tan(min(run[2], 0.9 * math.pi) / 2) for run in runs)
+    # corner cutting saves at most 2 w tan(Phi/2) per turn (w = half the local slack; the
+    # largest signed distance near the turn is used, so chambers give generous savings)
+    saving = 0.0
+    for _s0, _s1, phi, _R, i, j in runs:
+        win = slice(max(0, i - 40), min(len(sd), j + 40))
+        w = max(0.0, float(np.max(sd[win])) - need)
+        saving += 2 * w * math.tan(min(phi, 0.9 * math.pi) / 2)
     lower = max(float(np.linalg.norm(g.position - problem.entry.position)) - g.tolerance,
                 problem.route_length - saving - g.tolerance)
     if lower > reach + 1e-9:
@@ -536,7 +555,8 @@ def _cross_section_max(problem, points, tangents):
 
     points, tangents : (K, 3).  2D: the normal line; 3D: a polar grid on the normal disc;
     radii up to the largest tube radius + 5 mm at 0.25 mm (2D) / 0.5 mm x 32 angles (3D).
-    Returns (K,) m.
+    Returns ``(max (K,) m, closed (K,) bool)``; ``closed`` is True where the sampled
+    cross-section ends in material all round (so it is bounded by walls).
     """
     from . import geometry
 
@@ -558,7 +578,11 @@ def _cross_section_max(problem, points, tangents):
         sr = (rad[:, None] * np.sin(ang)[None, :]).reshape(-1)
         q = P[:, None, :] + cr[None, :, None] * u[:, None, :] + sr[None, :, None] * v[:, None, :]
     sd = geometry.signed_distance(problem, q.reshape(-1, 3)).reshape(q.shape[:2])
-    return sd.max(axis=1)
+    if problem.dim == 2:
+        closed = (sd[:, 0] < 0) & (sd[:, -1] < 0)
+    else:
+        closed = np.all(sd[:, -len(ang):] < 0, axis=1)      # the outermost ring
+    return sd.max(axis=1), closed
 
 
 def _inside_inflated(obstacle, p, d) -> bool:
@@ -587,6 +611,9 @@ def _refine(problem, field_, x0, *, max_iter: int = 20, deadline: float = math.i
     need = spec.radius + problem.margin + FIELD_SAFETY
     two_d = problem.dim == 2
     shape = np.shape(x0)
+    approach = None
+    if problem.goal.approach is not None:
+        approach = np.asarray(problem.goal.approach, float)[: (2 if two_d else 3)][None, :]
     x = np.array(x0, dtype=float).reshape(-1)
 
     def project(v):
@@ -614,7 +641,10 @@ def _refine(problem, field_, x0, *, max_iter: int = 20, deadline: float = math.i
         c = (field_(_axis_samples(fk.poles, REFINE_SAMPLES)) - need).reshape(len(X), -1)
         deficit = (np.maximum(0.0, CENTRE_CLEARANCE - c) / 1e-3) ** 2
         residuals.cmin = c.min(axis=1)
-        return np.concatenate([tip[:, : (2 if two_d else 3)], deficit], axis=1)
+        parts = [tip[:, : (2 if two_d else 3)], deficit]
+        if approach is not None:          # soft: tip direction towards goal.approach
+            parts.append((fk.tip_direction[:, : (2 if two_d else 3)] - approach) / APPROACH_SCALE)
+        return np.concatenate(parts, axis=1)
 
     geom = field_.geom
 
@@ -847,6 +877,7 @@ def _ompl_search(problem, planner: str, seed: int, time_limit: float, refine: bo
     t_start = time.perf_counter()
     deadline = t_start + time_limit
     t_child = time.perf_counter()
+    c_child = time.process_time()
     ou.setLogLevel(ou.LogLevel.LOG_ERROR)
     if seed_ompl:
         ou.RNG.setSeed(int(seed) + 1)          # OMPL treats seed 0 as "use the clock"
@@ -1058,6 +1089,7 @@ def _ompl_search(problem, planner: str, seed: int, time_limit: float, refine: bo
         "violations": last_violations,
         "coarse_goal_m": coarse,
         "search_time_s": time.perf_counter() - t_child,
+        "search_cpu_s": time.process_time() - c_child,
     }
     del pl, ptc, new_planner, pdef, tipgoal, si, space, cspace, proj
     if found is None:
@@ -1150,6 +1182,7 @@ def find_path(problem, planner: str = DEFAULT_PLANNER, seed: int = 0,
     from . import geometry, kinematics  # noqa: F401
 
     t0 = time.perf_counter()
+    c0 = time.process_time()
     if check:
         reasons = diagnose(problem)
         if reasons:
@@ -1170,6 +1203,9 @@ def find_path(problem, planner: str = DEFAULT_PLANNER, seed: int = 0,
         raw = _ompl_search(problem, planner, int(seed), budget, refine, seeded, guide)
     info = dict(raw["info"])
     info.update({"diagnose_time_s": t_diag, "seed_applied": seeded, "isolated": bool(isolate)})
+    # CPU seconds of this call: the parent's own plus (if forked) the child's search
+    info["cpu_s"] = (time.process_time() - c0) + (info.get("search_cpu_s", 0.0) if isolate
+                                                   else 0.0)
     if raw["status"] != "exact":
         return SearchResult(status="failed", planner=planner, seed=int(seed),
                             time_s=time.perf_counter() - t0, diagnostics=info)
@@ -1179,6 +1215,9 @@ def find_path(problem, planner: str = DEFAULT_PLANNER, seed: int = 0,
                                      problem.robot.radius)
     signed = raw["x"] if problem.dim == 2 else None
     info["ompl_bends_deg"] = np.round(units.rad_to_deg(np.asarray(raw["x0"])), 4).tolist()
+    if problem.goal.approach is not None:      # reported, not enforced by the search
+        c = float(np.clip(fk.tip_direction @ problem.goal.approach, -1.0, 1.0))
+        info["approach_error_deg"] = float(units.rad_to_deg(math.acos(c)))
     return SearchResult(
         status="exact", bends=th, directions=gm, signed_bends=signed, points=fk.points,
         clearances=clr, min_clearance=float(clr.min()),

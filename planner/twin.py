@@ -157,17 +157,20 @@ class TwinSettings:
     base_kp : base slide position gain, N/m; base_force : its force limit, N (a stalled
         base is reported, not hidden).
     steer_rate : 1/s, convergence rate of the tendon-tension controller; tendon_max : N,
-        the tension cap (a head blocked by a wall is reported as saturated).
+        the tension cap (a head blocked by a wall is reported as saturated);
+        drive_damping : damping of the stiff tendon drive as a fraction of its critical
+        damping (small: a damped drive resists the joint motion of the advancing body
+        and presses it on the walls -- not quasi-static).
     guide_clearance : radial clearance of the straight guide behind the entry, m.
     lock_stiffness : N m/rad added to the joints still behind the entry (the rigid stub).
     """
 
     timestep: float = 1.0e-3
-    advance_time: float = 0.4
-    extend_time: float = 0.2
-    steer_time: float = 0.25
+    advance_time: float = 0.8
+    extend_time: float = 0.4
+    steer_time: float = 0.5
     switch_time: float = 0.03
-    settle_time: float = 0.08
+    settle_time: float = 0.16
     filter_window: float = 0.03
     sample_every: int = 4
     wall_spacing: float = 0.002
@@ -182,6 +185,7 @@ class TwinSettings:
     base_force: float = 20.0
     steer_rate: float = 25.0
     tendon_max: float = 50.0
+    drive_damping: float = 1.0
     guide_clearance: float = 5.0e-5
     lock_stiffness: float = 0.3
 
@@ -696,13 +700,19 @@ class TwinSim:
         m.jnt_stiffness[self.jb] = kh
         m.qpos_spring[self.qa] = 0.5 * ref
         m.qpos_spring[self.qb] = 0.5 * ref
-        kd = kh.copy()
+        self.kh = kh
+        self._update_damping()
+
+    def _update_damping(self) -> None:
+        """Joint damping at ``damping_ratio`` of critical for the current stiffness,
+        including the tendon drive's while it pulls (quasi-static settling)."""
+        kd = self.kh.copy()
         ks = getattr(self.mech, "k_steer", None)
-        if self.steer_on and ks is not None:           # the tendon drive is a spring too
-            kd[: self.steer_k] += 2.0 * float(ks)
+        if self.steer_on and ks is not None and self.T > 0.0:
+            kd[: self.steer_k] += 2.0 * float(ks) * self.st.drive_damping ** 2
         damp = 2.0 * self.st.damping_ratio * np.sqrt(kd * self.hinge_inertia)
-        m.dof_damping[self.va] = damp
-        m.dof_damping[self.vb] = damp
+        self.m.dof_damping[self.va] = damp
+        self.m.dof_damping[self.vb] = damp
 
     # ---- loads applied every step -----------------------------------------
     def _tendon_torques(self) -> np.ndarray:
@@ -739,6 +749,8 @@ class TwinSim:
             eps = 1e-4
             T = float(ks) / self.spec.tendon_radial * 0.5 * (err + math.sqrt(err * err
                                                                               + eps * eps))
+            if err < -10 * eps:
+                T = 0.0                       # slack (the smoothing tail is negligible)
         else:
             x = alpha - 0.5 * self.sigma * qh
             arm = max(r * math.sin(x), 1e-4)
@@ -872,6 +884,8 @@ class TwinSim:
             if on_step is not None:
                 on_step(k)
             self._steer_update()
+            if self.steer_on and k % 4 == 0:
+                self._update_damping()
             self._apply_loads(fric=(k % 4 == 0))
             mj.mj_step(self.m, self.d)
             self._steps += 1

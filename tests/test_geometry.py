@@ -264,23 +264,28 @@ def _casadi_fn(problem, k):
     return ca.Function("f", [x], [e, ca.gradient(e, x)])
 
 
-@pytest.mark.parametrize("name", ["c_sharp", "s_gentle", "gastric_3d"])
-def test_casadi_tube_distance_matches_numpy(name):
-    p = load_problem(ROOT / "problems" / f"{name}.toml")
+def _assert_casadi_matches_numpy(p, t, rng):
+    """Every piece of ``p``: CasADi distance == numpy per-piece distance (1e-12 m) at points
+    within 4 mm (normal offsets) of the centreline at fractions ``t`` of the piece."""
     cache = geometry.prepare(p)
-    rng = np.random.default_rng(6)
     for k, pr in enumerate(cache.pieces):
         f = _casadi_fn(p, k)
-        t = rng.uniform(0.02, 0.98, 8)
-        centre, tan, rad = pr.at(t)
-        off = rng.normal(size=(8, 3)) * 0.004
+        centre, tan, _ = pr.at(t)
+        off = rng.normal(size=(len(t), 3)) * 0.004
         off -= (off * tan).sum(1, keepdims=True) * tan          # stay within the piece's range
         if p.dim == 2:
             off[:, 2] = 0.0
         q = centre + off
         ref = cache.piece_distances(q)[:, k]
         got = np.array([float(f(qq)[0]) for qq in q])
-        np.testing.assert_allclose(got, ref, atol=1e-12)
+        np.testing.assert_allclose(got, ref, atol=1e-12, err_msg=f"piece {k} ({pr.kind})")
+
+
+@pytest.mark.parametrize("name", ["c_sharp", "s_gentle", "gastric_3d"])
+def test_casadi_tube_distance_matches_numpy(name):
+    p = load_problem(ROOT / "problems" / f"{name}.toml")
+    rng = np.random.default_rng(6)
+    _assert_casadi_matches_numpy(p, rng.uniform(0.02, 0.98, 8), rng)
 
 
 def test_casadi_distance_smooth_on_the_centreline():
@@ -362,3 +367,75 @@ def test_regression_tapered_tube_was_not_1_lipschitz():
     b = a - np.array([0.001953125, 0.0, 0.0])
     sa, sb = geometry.signed_distance(GASTRIC, np.stack([a, b]))
     assert abs(sa - sb) <= 0.001953125 + 1e-12
+
+
+def _u_turn_with_ring(inner_diameter_mm=17.0):
+    d = {"format": FORMAT, "name": "u", "dim": 2, "bend_mode": "sharp",
+         "entry": {"position_mm": [0.0, 0.0], "direction": [0.0, 1.0]},
+         "channel": [{"inner_diameter_mm": 20.0, "pieces": [
+             {"kind": "straight", "length_mm": 100.0},
+             {"kind": "arc", "radius_mm": 40.0, "angle_deg": 180.0, "turn": "right"},
+             {"kind": "straight", "length_mm": 100.0}]}],
+         "checkpoint": [{"name": "mid", "s_mm": 50.0, "inner_diameter_mm": inner_diameter_mm,
+                         "thickness_mm": 3.0}],
+         "goal": {"at_end": True, "tolerance_mm": 2.0}}
+    return problem_from_dict(d)
+
+
+def test_regression_ring_plane_blocked_the_return_leg_of_a_u_turn():
+    """Bug: a checkpoint ring narrower than its tube was an unbounded annulus, so its
+    plane made every other part of the route it crossed material.  In a U-turn (legs
+    80 mm apart, 20 mm tube, a 17 mm ring at s = 50 mm on the first leg) the return leg's
+    centreline at the ring's height had signed distance -1.5 mm instead of +10 mm."""
+    p = _u_turn_with_ring()
+    assert len(geometry.prepare(p).rings) == 1
+    sd = geometry.signed_distance(p, [[0.080, 0.050, 0.0]])
+    assert sd[0] == pytest.approx(0.010, abs=1e-12)
+
+
+def test_ring_is_a_bounded_annulus_closed_form():
+    """The ring is material from its inner radius out to RING_WALL beyond the tube wall;
+    in the ring's plane: free radius 8.5 mm, ring material from 8.5 to 12 mm."""
+    p = _u_turn_with_ring()
+    ring = geometry.prepare(p).rings[0]
+    assert ring.outer_radius == pytest.approx(R_TUBE + geometry.RING_WALL, abs=1e-12)
+    x = np.array([0.0, 0.004, 0.009, 0.0105, 0.0125, 0.013])
+    pts = np.stack([x, np.full_like(x, 0.050), np.zeros_like(x)], axis=1)
+    ring_sd = geometry._solid_sdf(ring, pts)
+    np.testing.assert_allclose(ring_sd, [0.0085, 0.0045, -0.0005, -0.0015, 0.0005, 0.001],
+                               atol=1e-12)
+    # with the tube: free inside the ring's bore, material beyond it
+    np.testing.assert_allclose(geometry.signed_distance(p, pts),
+                               [0.0085, 0.0045, -0.0005, -0.0015, -0.0025, -0.003], atol=1e-12)
+
+
+def _tapered_problem(angle_deg):
+    return _problem([{"kind": "straight", "length_mm": 40.0, "inner_diameter_mm": 20.0,
+                      "end_inner_diameter_mm": 16.0},
+                     {"kind": "arc", "radius_mm": 40.0, "angle_deg": angle_deg,
+                      "direction_deg": 90.0, "end_inner_diameter_mm": 24.0}],
+                    diameter=20.0)
+
+
+@pytest.mark.parametrize("angle_deg", [120.0, 270.0])
+def test_casadi_tapered_pieces_match_numpy(angle_deg):
+    """Tapered straight and arc pieces (the shipped problems have none): CasADi equals the
+    numpy per-piece distance to 1e-12 m wherever the projection falls inside the piece."""
+    p = _tapered_problem(angle_deg)
+    pieces = geometry.prepare(p).pieces
+    assert [pr.kind for pr in pieces] == ["segment", "arc"]
+    assert all(pr.r0 != pr.r1 for pr in pieces)
+    _assert_casadi_matches_numpy(p, np.linspace(0.02, 0.98, 25), np.random.default_rng(12))
+
+
+def test_regression_casadi_arc_taper_wrapped_beyond_180_deg():
+    """Bug: the CasADi arc parameter was atan2(y, x) / phi, which wraps to a negative angle
+    beyond 180 deg, so on a 270 deg arc tapering from 8 to 12 mm radius the centreline
+    point at 200 deg got radius 8 mm (clamped t = 0) instead of 10.963 mm."""
+    p = _tapered_problem(270.0)
+    pr = geometry.prepare(p).pieces[1]
+    centre, _, rad = pr.at([200.0 / 270.0])
+    assert rad[0] == pytest.approx(0.008 + 200.0 / 270.0 * 0.004, abs=1e-15)
+    val = float(_casadi_fn(p, 1)(centre[0])[0])
+    cosa = 1.0 / math.sqrt(1.0 + (0.004 / pr.length) ** 2)
+    assert val == pytest.approx(rad[0] * cosa, abs=1e-9)

@@ -20,7 +20,7 @@ ROOT = Path(__file__).resolve().parents[1]
 COLUMNS = ("Tendon", "ES1", "ES2", "ES3", "ES4")
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def tables(name: str) -> dict:
     prob = load_problem(ROOT / "problems" / f"{name}.toml")
     sb = np.asarray(prob.reference_bends(), float)
@@ -46,6 +46,11 @@ def _max_cell(table) -> float:
     ("c_gentle", "middle", "phase2"),
     # Table II: S-Sharp middle, phase II: Tendon 418 +- 40, ES1..ES4 103..111 mN
     ("s_sharp", "middle", "phase2"),
+    # Table II: S-Sharp middle, phase III: Tendon 340 +- 49, ES1..ES4 52..63 mN.  Known
+    # structural miss (docs/calibration.md "Reading the fit"): the model's tendon-only body
+    # does not touch the middle ring once the tip has passed the top.
+    pytest.param("s_sharp", "middle", "phase3", marks=pytest.mark.xfail(
+        strict=True, reason="model: tendon-only NT at the S-Sharp middle ring in phase III")),
 ])
 def test_fjm_assisted_below_tendon_only_where_table2_has_both(scenario, checkpoint, phase):
     t = tables(scenario)

@@ -298,3 +298,26 @@ def test_trust_region_never_accepts_a_worse_true_merit():
     rec = nlp.solve((1,) * len(ref), "ES1", ref)
     assert rec.success
     assert rec.objective <= start + 1e-9
+
+
+def test_regression_rejected_first_step_returned_the_projected_start():
+    """Bug: on spiral_sharp (search seed 0) the partition (1, 4, 4, 3), screened from the
+    (1, 3, 3, 3, 2) solution, came back as Solve_Succeeded with the tip 3.243 mm from
+    the goal (tolerance 2 mm) and segment 7 at -1.165 mm clearance: the trust-region
+    loop rejected its first step and returned the start, the previous solution merely
+    projected onto the coarser partition.  A successful solve must be feasible."""
+    from planner.search import find_path
+
+    prob = problem("spiral_sharp")
+    sr = find_path(prob, seed=0)
+    wb = O.warm_bends_from_search(prob, sr)
+    nlp = O.ChainNLP(prob, len(wb), near_bends=wb)
+    fpar = nlp.force_model.values(wb, (1,) * len(wb), "ES1")
+    prev = nlp.solve((1, 3, 3, 3, 2), "ES1", wb, max_outer=1, fparams=fpar)
+    assert prev.success
+    for part in [(1, 4, 4, 3), (4, 4, 4), (2, 4, 4, 2)]:
+        rec = nlp.solve(part, "ES1", x0=prev.x, max_outer=1, fparams=fpar)
+        if rec.success:
+            check = O.verify_plan(prob, nlp.project(nlp.bends_of(rec.x), part))
+            assert check["violations"] == [], (part, check["violations"])
+            assert check["tip_error_m"] <= prob.goal.tolerance

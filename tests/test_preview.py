@@ -280,7 +280,7 @@ def test_preview_cli(tmp_path, capsys):
     problem = load_problem(ROOT / "problems" / "c_gentle.toml")
     plan_path = write_plan(tmp_path / "p.json", reference_plan(problem))
     rc = main(["preview", str(plan_path), "-o", str(tmp_path / "p.png"), "--animate",
-               str(tmp_path / "p.gif"), "--json"])
+               str(tmp_path / "p.gif"), "--frames", "6", "--json"])
     cap = capsys.readouterr()
     assert rc == 0, cap.err
     man = json.loads(cap.out)
@@ -288,7 +288,10 @@ def test_preview_cli(tmp_path, capsys):
         "fjm", "tdcr"}
     assert (tmp_path / "p.png").stat().st_size > 20_000
     assert (tmp_path / "p.gif").stat().st_size > 5_000
-    assert "animation:" in cap.err and "mechanics model states" in cap.err
+    assert "animation: 6 frames" in cap.err and "mechanics model states" in cap.err
+    from PIL import Image
+    with Image.open(tmp_path / "p.gif") as im:
+        assert im.n_frames == 6
 
 
 def test_preview_cli_bad_input(tmp_path, capsys):

@@ -458,7 +458,9 @@ def test_regression_huge_length_is_rejected_not_sampled():
 
 _SHIPPED_DATA = [tomllib.loads(p.read_text()) for p in PROBLEMS]
 _VALUES = ["x", "", -1, 0, 0.5, -2.5, 1e12, True, [], [1], [1, 2], [1, 2, 3, 4], {},
-           {"a": 1}, [[1, 2]], [["a"]], 2, 3, "left", "arc", [0, 0, 0], [0, 0]]
+           {"a": 1}, [[1, 2]], [["a"]], 2, 3, "left", "arc", [0, 0, 0], [0, 0],
+           10 ** 400, -10 ** 400, math.nan, math.inf, [math.nan, 0.0, 0.0], [10 ** 400, 0, 0],
+           [0.0, math.nan], "../outside.stl", "/etc/passwd"]
 
 
 def _leaf_paths(d, path=()):
@@ -491,3 +493,161 @@ def test_any_single_corruption_gives_a_clear_error_or_a_problem(i, j, value):
         problem_from_dict(d, file="corrupt.toml", base_dir=ROOT / "problems")
     except ProblemFileError as exc:
         assert exc.message.startswith("corrupt.toml") and "\n" not in exc.message
+
+
+# ----------------------------------------------------------------------------- nasty inputs
+HUGE = 10 ** 400          # a valid TOML integer that does not fit in a float
+
+
+@pytest.mark.parametrize("mutate, field", [
+    (lambda d: d.update(margin_mm=HUGE), "margin_mm"),
+    (lambda d: d["channel"][0]["pieces"][0].update(length_mm=HUGE),
+     "channel[0].pieces[0].length_mm"),
+    (lambda d: d["entry"].update(position_mm=[HUGE, 0.0]), "entry.position_mm"),
+    (lambda d: d.update(gravity=[0.0, -HUGE]), "gravity"),
+    (lambda d: d.update(robot={"cap_radius_mm": HUGE}), "robot.cap_radius_mm"),
+    (lambda d: d.update(robot={"segment_count": HUGE}), "robot.segment_count"),
+    (lambda d: d.update(reference={"signed_bends_deg": [HUGE] + [0] * 11}),
+     "reference.signed_bends_deg"),
+    (lambda d: d.update(checkpoint=[{"name": "a", "s_mm": HUGE, "inner_diameter_mm": 20.0}]),
+     "checkpoint[0].s_mm"),
+])
+def test_regression_huge_integer_raised_overflowerror(mutate, field):
+    """Bug: a 400-digit TOML integer reached math.isfinite / float() and raised
+    "OverflowError: int too large to convert to float" (a traceback, exit code 1)."""
+    d = _base2d()
+    mutate(d)
+    with pytest.raises(ProblemFileError) as ei:
+        problem_from_dict(d, file="x.toml")
+    assert ei.value.field == field
+    assert len(ei.value.message) < 400 and "\n" not in ei.value.message
+    if field in ("margin_mm", "robot.cap_radius_mm", "robot.segment_count"):
+        assert "is an integer of 401 digits (integer)" in ei.value.message
+
+
+@pytest.mark.parametrize("ref, fragment", [
+    ({"signed_bends_deg": [math.nan] + [0.0] * 11}, "(finite, within +-360"),
+    ({"signed_bends_deg": [math.inf] + [0.0] * 11}, "(finite, within +-360"),
+])
+def test_regression_nan_reference_bends_were_accepted(ref, fragment):
+    """Bug: [reference] values were type-checked but not range-checked for NaN (every
+    comparison with NaN is false, so the +-15 deg limit let it through)."""
+    d = _base2d(reference=ref)
+    with pytest.raises(ProblemFileError) as ei:
+        problem_from_dict(d, file="x.toml")
+    assert ei.value.field == "reference.signed_bends_deg" and fragment in ei.value.message
+
+
+def test_regression_nan_3d_reference_bends_were_accepted():
+    d = _base2d(dim=3, reference={"bends_deg": [math.nan] + [0.0] * 11,
+                                  "directions_deg": [0.0] * 12})
+    d["entry"] = {"position_mm": [0, 0, 0], "direction": [0, 1, 0]}
+    with pytest.raises(ProblemFileError, match=r"\(finite, within \+-360"):
+        problem_from_dict(d, file="x.toml")
+
+
+def test_gravity_message_asks_for_an_acceleration_not_a_position():
+    """Regression: gravity = "down" said "expected a position in mm"."""
+    with pytest.raises(ProblemFileError) as ei:
+        problem_from_dict(_base2d(gravity="down"), file="x.toml")
+    assert "m/s^2" in ei.value.message and "position" not in ei.value.message
+
+
+def test_every_message_says_what_to_do():
+    """Messages without specific advice end with a pointer to the format description."""
+    with pytest.raises(ProblemFileError) as ei:
+        problem_from_dict(_base2d(margin_mm=-1.0), file="x.toml")
+    msg = ei.value.message
+    assert msg.startswith("x.toml: field 'margin_mm' is -1.0, expected a number >= 0")
+    assert msg.endswith("docs/problem-format.md).") and "\n" not in msg
+
+
+def _mesh_problem(tmp_path, mesh_file):
+    """A 3D problem file in tmp_path/prob with a mesh obstacle ``file = mesh_file``."""
+    d = tmp_path / "prob"
+    (d / "meshes").mkdir(parents=True, exist_ok=True)
+    text = f"""
+format = "{FORMAT}"
+name = "m"
+dim = 3
+bend_mode = "sharp"
+[entry]
+position_mm = [0, 0, 0]
+direction = [0, 0, 1]
+[[channel]]
+inner_diameter_mm = 20.0
+[[channel.pieces]]
+kind = "straight"
+length_mm = 100.0
+[[obstacle]]
+shape = "mesh"
+file = "{mesh_file}"
+[goal]
+at_end = true
+tolerance_mm = 2.0
+"""
+    (d / "p.toml").write_text(text)
+    return d / "p.toml"
+
+
+def _box_stl(path, lo=(30.0, 30.0, 30.0), hi=(40.0, 40.0, 40.0)):
+    import itertools
+
+    c = np.array(list(itertools.product(*zip(lo, hi, strict=True))))
+    quads = [(0, 1, 3, 2), (4, 6, 7, 5), (0, 4, 5, 1), (2, 3, 7, 6), (0, 2, 6, 4), (1, 5, 7, 3)]
+    lines = ["solid box"]
+    for q in quads:
+        for tri in ((q[0], q[1], q[2]), (q[0], q[2], q[3])):
+            lines += ["facet normal 0 0 0", "outer loop"]
+            lines += [f"vertex {c[i][0]} {c[i][1]} {c[i][2]}" for i in tri]
+            lines += ["endloop", "endfacet"]
+    path.write_text("\n".join(lines + ["endsolid box"]) + "\n")
+
+
+def test_mesh_beside_the_problem_file_loads(tmp_path):
+    f = _mesh_problem(tmp_path, "meshes/box.stl")
+    _box_stl(f.parent / "meshes" / "box.stl", lo=(-3.0, -3.0, 40.0), hi=(3.0, 3.0, 50.0))
+    p = load_problem(f)
+    assert p.obstacles[0].kind == "mesh" and p.obstacles[0].triangles.shape == (12, 3, 3)
+    # a 6 mm cube on the tube axis: its centre is 3 mm deep in material, 1 mm in front of
+    # it the free space is 1 mm deep
+    np.testing.assert_allclose(geometry.signed_distance(p, [[0, 0, 0.045], [0, 0, 0.039]]),
+                               [-0.003, 0.001], atol=1e-12)
+
+
+@pytest.mark.parametrize("where", ["../outside.stl", "meshes/../../outside.stl", "ABS"])
+def test_mesh_path_outside_the_problem_directory_is_rejected(tmp_path, where):
+    outside = tmp_path / "outside.stl"
+    _box_stl(outside)
+    f = _mesh_problem(tmp_path, str(outside) if where == "ABS" else where)
+    with pytest.raises(ProblemFileError) as ei:
+        load_problem(f)
+    msg = ei.value.message
+    assert ei.value.field == "obstacle[0].file"
+    assert "stays inside its directory" in msg and "self-contained" in msg
+
+
+@pytest.mark.parametrize("setup, fragment", [
+    (lambda m: (m / "loop.stl").symlink_to(m / "loop.stl"), "broken or looping symlink"),
+    (lambda m: (m / "loop.stl").mkdir(), "not a regular file"),
+    (lambda m: (m / "loop.stl").write_text("solid x\nvertex 0 0\nendsolid\n"),
+     "bad vertex line 'vertex 0 0'"),
+    (lambda m: (m / "loop.stl").write_text("solid x\nvertex 0 nan 0\nendsolid\n"),
+     "bad vertex line"),
+    (lambda m: (m / "loop.stl").write_bytes(b"\x80\x81binary stl" * 10), "not a readable text"),
+])
+def test_bad_mesh_files_give_one_line_messages(tmp_path, setup, fragment):
+    f = _mesh_problem(tmp_path, "meshes/loop.stl")
+    setup(f.parent / "meshes")
+    with pytest.raises(ProblemFileError) as ei:
+        load_problem(f)
+    assert ei.value.field == "obstacle[0].file"
+    assert fragment in ei.value.message and "\n" not in ei.value.message
+
+
+def test_obj_face_index_out_of_range_is_a_message(tmp_path):
+    f = _mesh_problem(tmp_path, "meshes/t.obj")
+    (f.parent / "meshes" / "t.obj").write_text(
+        "v 0 0 0\nv 1 0 0\nv 0 1 0\nf 1 2 3\nf 1 2 9\nf -7 1 2\nf 1 2 3\n")
+    with pytest.raises(ProblemFileError, match="face index out of range"):
+        load_problem(f)

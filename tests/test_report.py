@@ -180,3 +180,23 @@ def test_report_cli_bad_input(tmp_path, capsys):
     assert main(["report", str(bad), "-o", str(tmp_path / "x.png")]) == 2
     assert "journal" in capsys.readouterr().err
     assert not (tmp_path / "x.png").exists()
+
+
+def test_report_without_sensor_readings(emulated, tmp_path):
+    """A board without sensors: the report still shows the executed base advance, one
+    (empty) panel per checkpoint that says so, and no measured table."""
+    from planner.commands.report import make_report
+    from planner.commands.run import execute_on_emulator
+    problem, plan, _out, _res, _n = emulated
+    res, n = execute_on_emulator(plan, problem, tmp_path / "j.jsonl", time_scale=0.0)
+    assert res.status == "completed" and n == 0
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        man, measured, notes = make_report(tmp_path / "j.jsonl", tmp_path / "r.png",
+                                           plan=plan, problem=problem)
+    assert measured == {}
+    assert any("no checkpoint force readings" in x for x in notes)
+    assert "motion" in man.axes and list(man.checkpoints) == ["bottom", "middle", "top"]
+    # only the predicted columns remain in the table
+    assert man.table[0] == ("checkpoint", "I: predicted (fjm)", "II: predicted (fjm)",
+                            "III: predicted (fjm)")

@@ -81,3 +81,21 @@ def test_bend_limit_by_mode():
     assert PROTOTYPE.bend_limit("sharp") == PROTOTYPE.bend_limit_max
     with pytest.raises(ValueError):
         PROTOTYPE.bend_limit("medium")
+
+
+@pytest.mark.parametrize("data, field, fragment", [
+    ({"fjm_azimuths_deg": [45, float("nan"), 225, 315]}, "robot.fjm_azimuths_deg",
+     "finite numbers"),
+    ({"tendon_azimuths_deg": [0, float("inf")]}, "robot.tendon_azimuths_deg", "finite numbers"),
+    ({"cap_radius_mm": 10 ** 400}, "robot.cap_radius_mm", "an integer of 401 digits"),
+    ({"tendon_azimuths_deg": [0, 10 ** 400]}, "robot.tendon_azimuths_deg", "finite numbers"),
+    ({"segment_count": 10 ** 400}, "robot.segment_count", "an integer of 401 digits"),
+    ({"segment_count": 0}, "robot.segment_count", "between 1 and 1000000"),
+])
+def test_regression_non_finite_and_huge_values(data, field, fragment):
+    """Bugs: NaN/inf channel azimuths were accepted (only their type was checked), and a
+    400-digit integer raised OverflowError in math.isfinite (a traceback)."""
+    with pytest.raises(ProblemFileError) as e:
+        RobotSpec.from_mm_dict(data, file="bad.toml")
+    assert e.value.field == field
+    assert fragment in e.value.message and len(e.value.message) < 300

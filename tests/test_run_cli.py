@@ -9,6 +9,8 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
+import pytest
+
 from planner.cli import main
 from planner.commands.run import bundled_problems
 
@@ -75,3 +77,34 @@ def test_run_rejects_a_bad_time_scale_and_missing_files(tmp_path, capsys):
     assert main(["run", str(tmp_path / "missing.toml"), "-o", str(tmp_path)]) == 2
     assert "does not exist" in capsys.readouterr().err
     assert not any(tmp_path.iterdir())
+
+
+def test_predicted_sensors_read_the_ring_forces_at_the_deployed_length():
+    """The emulator's sensor model: base b mm -> b / 15 slots deployed -> the total force
+    (mN) the prediction's segments exert on each ring in the states at that length."""
+    import numpy as np
+
+    from planner.commands.preview import simulate_prediction
+    from planner.commands.run import PredictedSensors, reference_plan
+    from planner.problem import load_problem
+    problem = load_problem(C_GENTLE)
+    plan = reference_plan(problem)
+    pred = simulate_prediction(plan, problem, "fjm", "ES1")
+    names = [c.name for c in problem.checkpoints]
+    model = PredictedSensors(pred, names, problem.robot.segment_length)
+    ells = np.array([s.ell for s in pred.steps])
+    for ell in (3.0, 7.0, 12.0):
+        at = [s for s, e in zip(pred.steps, ells, strict=True) if abs(e - ell) < 1e-6]
+        assert at, ell
+        want = np.mean([np.asarray(s.ring_force).sum(axis=1) for s in at], axis=0) * 1e3
+        got = model({"positions_mm": {"base": 15.0 * ell}}, 0.0)
+        assert list(got) == names
+        np.testing.assert_allclose([got[n] for n in names], want, rtol=1e-12, atol=1e-9)
+    # halfway between two deployed lengths the reading is interpolated
+    a = model({"positions_mm": {"base": 15.0 * 7.0}}, 0.0)
+    b = model({"positions_mm": {"base": 15.0 * 8.0}}, 0.0)
+    e = sorted({round(x, 6) for x in ells if 7.0 < x < 8.0})
+    if not e:  # no sub-step states in between: plain linear interpolation
+        mid = model({"positions_mm": {"base": 15.0 * 7.5}}, 0.0)
+        for n in names:
+            assert mid[n] == pytest.approx(0.5 * (a[n] + b[n]), abs=1e-9)

@@ -299,3 +299,17 @@ def test_a_dying_search_process_is_a_search_failure_not_a_hang():
     # and an exception inside the child comes back as itself
     with pytest.raises(ZeroDivisionError):
         search._run_isolated(divmod, 1, 0)
+
+
+def test_tip_turns_towards_the_goal_approach_direction():
+    """gastric_3d asks for an approach along the far wall's normal; the search reports the
+    tip's angle to it (recomputed here from the kinematics) and keeps it small."""
+    problem = _load("gastric_3d")
+    res = search.find_path(problem, seed=2)
+    independent_check(problem, res)
+    fk = kinematics.forward_kinematics(problem.robot, res.bends, res.directions,
+                                       problem.entry.position, problem.entry.rotation)
+    ang = math.degrees(math.acos(float(np.clip(fk.tip_direction @ problem.goal.approach,
+                                               -1, 1))))
+    assert res.diagnostics["approach_error_deg"] == pytest.approx(ang, abs=1e-9)
+    assert ang < 15.0

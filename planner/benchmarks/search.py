@@ -84,6 +84,8 @@ def run(args, progress) -> str:
                 "t_med": float(np.median(tk)), "t_q1": float(np.percentile(tk, 25)),
                 "t_q3": float(np.percentile(tk, 75)), "t_min": float(np.min(t)),
                 "t_max": float(np.max(t)),
+                "cpu_med": float(np.median([r.diagnostics.get("cpu_s", np.nan) for r in ok]))
+                if ok else float("nan"),
                 "clr_med": float(np.median(clr)) if ok else float("nan"),
                 "clr_min": float(np.min(clr)) if ok else float("nan"),
                 "len_med": float(np.median([r.length for r in ok]) * 1000) if ok else float("nan"),
@@ -121,7 +123,9 @@ def _markdown(rows, seeds, planners, tl, total, load0, load1, search) -> str:
          "exact check (rolling-cap FK, every bend <= limit, every segment capsule clear by the "
          "margin, tip within the goal tolerance).  Time = the whole `find_path` call (forked "
          "search: diagnosis, clearance field, OMPL, refinement, exact check).  Clearance = "
-         "minimum over segments of the capsule clearance *beyond the margin*.  Formulation "
+         "minimum over segments of the capsule clearance *beyond the margin*.  CPU = CPU "
+         "seconds of the call (parent + search child), less sensitive to the shared load.  "
+         "Formulation "
          "and design measurements: `planner/search.py` docstring.", "",
          "## Targets", ""]
     paper = [r for r in rows if r["planner"] == d and r["kind"] == "paper"]
@@ -142,15 +146,17 @@ def _markdown(rows, seeds, planners, tl, total, load0, load1, search) -> str:
         L.append(f"- Median time < 1 s on the 3D problems: **{'yes' if worst < 1.0 else 'no'}** ("
                  + ", ".join(f"{r['problem']} {_fmt_t(r['t_med'])}" for r in three) + ").")
     L += ["", "## Results", "",
-          "| problem | planner | solved | time median | IQR | min - max | clearance median / "
-          "worst (mm) | length median (min - max) (mm) | propagations (median) | restarts |",
-          "|---|---|---|---|---|---|---|---|---|---|"]
+          "| problem | planner | solved | time median | IQR | min - max | CPU median | "
+          "clearance median / worst (mm) | length median (min - max) (mm) | "
+          "propagations (median) | restarts |",
+          "|---|---|---|---|---|---|---|---|---|---|---|"]
     for r in rows:
         L.append(
             f"| {r['problem']} | {r['planner']}{' (default)' if r['planner'] == d else ''} | "
             f"{r['ok']}/{r['n']} | {_fmt_t(r['t_med'])} | {_fmt_t(r['t_q1'])} - "
             f"{_fmt_t(r['t_q3'])} | {_fmt_t(r['t_min'])} - {_fmt_t(r['t_max'])} | "
-            f"{r['clr_med']:.2f} / {r['clr_min']:.2f} | {r['len_med']:.1f} "
+            f"{_fmt_t(r['cpu_med'])} | {r['clr_med']:.2f} / {r['clr_min']:.2f} | "
+            f"{r['len_med']:.1f} "
             f"({r['len_min']:.1f} - {r['len_max']:.1f}) | {r['props']:.0f} | {r['restarts']} |")
     L += ["", "Reproduce: `uv run jsnake bench search` (add `--planner-arena search.log` for an "
           "OMPL benchmark log; `--quick` for a 3-seed smoke run).", ""]

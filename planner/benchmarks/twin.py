@@ -121,15 +121,15 @@ def _peak(table_mn: dict) -> float:
     return max(vals) if vals else 0.0
 
 
-def _run_case(problem, mode, strategy, twin_mod, mech_mod, settings=None):
+def _run_case(problem, mode, strategy, twin_mod, mech_mod, settings=None, params=None):
     ref = np.asarray(problem.reference_bends(), float)
     bends, dirs = np.abs(ref), np.where(ref >= 0, 0.0, math.pi)
     t0 = time.perf_counter()
-    pr = mech_mod.simulate(problem, bends, dirs, mode=mode, strategy=strategy)
+    pr = mech_mod.simulate(problem, bends, dirs, mode=mode, strategy=strategy, params=params)
     t_qs = time.perf_counter() - t0
     t0 = time.perf_counter()
     tw = twin_mod.simulate(problem, bends, dirs, mode=mode, strategy=strategy,
-                           settings=settings)
+                           settings=settings, params=params)
     t_tw = time.perf_counter() - t0
     return pr, tw, t_qs, t_tw
 
@@ -152,6 +152,37 @@ def run(args, progress) -> str:
              "walls are frictionless like the quasi-static model's.  Forces in mN "
              "(NT = no touch, -- = no segment passed).  See docs/twin.md for why cells "
              "disagree.", ""]
+    from dataclasses import replace as _replace
+    base_params = mechanics.load_params()
+    variants = [("calibrated", base_params)]
+    if not getattr(args, "quick", False):
+        variants.append(("frictionless", _replace(base_params, fjm_friction_base=0.0,
+                                                  fjm_friction_per_rad=0.0,
+                                                  fjm_offset_friction=0.0, mu_wall=0.0)))
+    summary = []
+    for vname, vparams in variants:
+        body, ag, trend_lines, extra = _compare(names, strategies, pdir, vname, vparams,
+                                                twin, mechanics, load_problem, progress)
+        lines += body
+        summary.append((vname, ag, trend_lines))
+        if vname == "calibrated":
+            timings, statuses = extra
+    lines += ["## Summary", "", "| parameters | cells both touch | within x2 | share | "
+              "only qs | only twin |", "|---|---|---|---|---|---|"]
+    for vname, ag, _t in summary:
+        share = f"{100 * ag['share']:.0f} %" if ag["both"] else "n/a"
+        lines.append(f"| {vname} | {ag['both']} | {ag['agree']} | {share} | {ag['qs_only']} "
+                     f"| {ag['twin_only']} |")
+    lines.append("")
+    for vname, _ag, tl in summary:
+        lines += [f"Trends ({vname}):", ""] + tl + [""]
+    return _tail(lines, names, twin, load_problem, pdir, timings, statuses, progress)
+
+
+def _compare(names, strategies, pdir, vname, vparams, twin, mechanics, load_problem,
+             progress):
+    """One parameter variant: per-channel tables, agreement and trends (Markdown lines)."""
+    lines = [f"# Parameters: {vname}", ""]
     all_cells = []
     peaks = {}
     timings = {"qs": [], "twin": [], "ratio": []}
@@ -161,8 +192,9 @@ def run(args, progress) -> str:
         cols = []                       # (label, qs table, twin table)
         for mode, strat in [("tdcr", None)] + [("fjm", s) for s in strategies]:
             label = "tdcr" if mode == "tdcr" else strat
-            progress(f"twin: {name} {label}")
-            pr, tw, t_qs, t_tw = _run_case(problem, mode, strat or "ES1", twin, mechanics)
+            progress(f"twin: {vname} {name} {label}")
+            pr, tw, t_qs, t_tw = _run_case(problem, mode, strat or "ES1", twin, mechanics,
+                                           params=vparams)
             statuses.append((name, label, pr.status, tw.status))
             qs_mn, tw_mn = pr.forces_mn(), tw.forces_mn()
             cols.append((label, qs_mn, tw_mn))
@@ -175,7 +207,7 @@ def run(args, progress) -> str:
             timings["twin"].append(t_tw)
             sim_t = tw.diagnostics.get("sim_time_s", float("nan"))
             timings["ratio"].append(sim_t / max(tw.timings["replay"], 1e-9))
-        lines += [f"## {name}", ""]
+        lines += [f"## {name} ({vname})", ""]
         head = "| checkpoint | phase | " + " | ".join(
             f"{lab} qs | {lab} twin | ratio" + (" | paper" if name in PAPER and lab in
                                                PAPER[name] else "")
@@ -193,7 +225,7 @@ def run(args, progress) -> str:
                 lines.append(row)
         lines.append("")
     ag = agreement(all_cells)
-    lines += ["## Agreement", "",
+    lines += [f"## Agreement ({vname})", "",
               f"Cells where both models predict contact: **{ag['both']}**; within a factor 2: "
               f"**{ag['agree']}** ({100 * ag['share']:.0f} %)." if ag["both"] else
               "No cell where both models predict contact.",
@@ -208,13 +240,14 @@ def run(args, progress) -> str:
                          f"{c['phase'][-1]} | {_fmt(c['qs'])} | {_fmt(c['twin'])} | {ratio} |")
     lines += ["", "(the rows above are the disagreeing cells)", ""]
     # trends
-    lines += ["## Trends (peak cell per case, mN)", "",
+    lines += [f"## Trends ({vname}; peak cell per case, mN)", "",
               "| channel | tdcr qs | tdcr twin | ES1 qs | ES1 twin |", "|---|---|---|---|---|"]
     for name in names:
         a = peaks.get((name, "tdcr"), (0, 0))
         b = peaks.get((name, "ES1"), (0, 0))
         lines.append(f"| {name} | {a[0]:.0f} | {a[1]:.0f} | {b[0]:.0f} | {b[1]:.0f} |")
     lines.append("")
+    trend_lines = []
     for k, model in enumerate(("quasi-static", "twin")):
         fjm_low = [n for n in names if peaks[(n, "ES1")][k] < peaks[(n, "tdcr")][k]]
         sharp = []
@@ -224,11 +257,20 @@ def run(args, progress) -> str:
                 for lab in ("tdcr", "ES1"):
                     sharp.append((f"{shape.upper()} {lab}",
                                   peaks[(s, lab)][k] > peaks[(g, lab)][k]))
-        lines.append(f"* {model}: FJM-assisted peak below tendon-only on "
-                     f"{len(fjm_low)}/{len(names)} channels ({', '.join(fjm_low) or 'none'}); "
-                     "sharp above gentle: " + (", ".join(
-                         f"{lab} {'yes' if ok else 'no'}" for lab, ok in sharp) or "n/a") + ".")
+        trend_lines.append(
+            f"* {model}: FJM-assisted peak below tendon-only on "
+            f"{len(fjm_low)}/{len(names)} channels ({', '.join(fjm_low) or 'none'}); "
+            "sharp above gentle: " + (", ".join(
+                f"{lab} {'yes' if ok else 'no'}" for lab, ok in sharp) or "n/a") + ".")
+    lines += trend_lines + [""]
+    for n, lab, a, b in statuses:
+        if a != "ok" or b != "ok":
+            lines.append(f"* status {n} {lab}: quasi-static {a}, twin {b}")
     lines.append("")
+    return lines, ag, trend_lines, (timings, statuses)
+
+
+def _tail(lines, names, twin, load_problem, pdir, timings, statuses, progress):
     # time step and speed
     chk = names[0]
     progress(f"twin: {chk} ES1 at half the time step")

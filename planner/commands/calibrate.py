@@ -77,6 +77,8 @@ def run(args) -> int:
     extra = [f"- objective {cost:.3f}; {time.perf_counter() - t0:.0f} s on this machine",
              "- reproduce: `uv run jsnake calibrate` (deterministic; the report alone: "
              "`uv run jsnake calibrate --report-only`)"]
+    extra += cal.trend_report(rows)
+    extra += cal.lambda_report(params, args.problems_dir)
     md = cal.render_markdown(rows, params, cost, extra)
     _atomic_write(Path(args.report), md)
     progress(f"wrote {args.report} (objective {cost:.3f})")

@@ -34,6 +34,9 @@ def register(sub) -> None:
                    help="image to write (.png/.pdf/.svg; default: PLAN with .png)")
     p.add_argument("--animate", metavar="GIF", default=None,
                    help="also write an animation of the FTL cycles (GIF)")
+    p.add_argument("--frames", type=int, default=36,
+                   help="most animation frames (default 36; every state still counts "
+                        "towards the swept area)")
     p.add_argument("--problem", default=None,
                    help="problem file (default: the file named in the plan)")
     p.add_argument("--no-compare", action="store_true",
@@ -170,7 +173,7 @@ def comparison_predictions(plan: dict, problem) -> tuple[dict, list[str]]:
 
 
 def make_preview(plan_path, output, *, animate=None, problem_path=None, compare=True,
-                 dpi=110, plan=None, problem=None):
+                 dpi=110, plan=None, problem=None, frames=36):
     """Write the preview (and the animation) of a plan; returns (manifest, notes).
 
     compare: True to simulate the modes the plan does not carry, False for none, or a
@@ -200,7 +203,7 @@ def make_preview(plan_path, output, *, animate=None, problem_path=None, compare=
                                              main.get("strategy")).steps
             except (ImportError, NotImplementedError, JSnakeError, ValueError) as exc:
                 notes.append(f"animation shows the ideal bodies: simulation failed ({exc})")
-        amani = animate_plan(plan, problem, animate, states=states)
+        amani = animate_plan(plan, problem, animate, states=states, max_frames=frames)
         notes.append(f"animation: {amani.frames} frames, {amani.notes[0]} ({amani.notes[1]})"
                      f" -> {animate}")
     return manifest, notes
@@ -213,9 +216,11 @@ def run(args) -> int:
     if args.animate and Path(args.animate).suffix.lower() != ".gif":
         raise BadInputError(f"--animate {args.animate}: the animation must end in .gif "
                             "(Pillow writer; no ffmpeg needed).")
+    if args.frames < 1:
+        raise BadInputError(f"--frames {args.frames}: expected at least 1 frame.")
     manifest, notes = make_preview(args.plan, out, animate=args.animate,
                                    problem_path=args.problem, compare=not args.no_compare,
-                                   dpi=args.dpi)
+                                   dpi=args.dpi, frames=args.frames)
     for n in notes + list(manifest.notes):
         print(f"jsnake preview: note: {n}", file=sys.stderr)
     if args.json:

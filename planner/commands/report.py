@@ -275,7 +275,7 @@ def make_report(journal, output, *, plan_path=None, problem_path=None, plan=None
             traces.setdefault(c.name, (np.zeros(0), np.zeros(0)))
         order = [c.name for c in problem.checkpoints]
         traces = {k: traces[k] for k in order + [k for k in traces if k not in order]}
-    if not traces:
+    if not data.sensors:
         notes.append("the journal has no checkpoint force readings (the board has no "
                      "sensors fitted, or the emulator ran without a sensor model)")
     tables, phases, measured = {}, [], {}

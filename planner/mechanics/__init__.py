@@ -13,9 +13,11 @@ params=None, env=None, record_rects=True) -> Prediction``
     ``bends`` (n,) rad >= 0 and ``directions`` (n,) rad per path slot (2D: 0 = left,
     pi = right, docs/conventions.md); ``cycles``: list of ``planner.schedule.Cycle``
     (segments, bend, direction, fjm_order); ``None`` = one segment per cycle steered to
-    the path bend with the FJM order of ``strategy`` (``strategy_order``).  ``mode``
-    "fjm" | "tdcr".  ``problem`` may be None if ``env`` (an :class:`Env`) and the robot
-    spec are given via ``spec=``.
+    the path bend with the FJM order of ``strategy`` (``strategy_order``); given cycles,
+    each cycle's (bend, direction) is the tendon command for its new joints and the path
+    bends are the plan the metrics compare against.  ``mode`` "fjm" | "tdcr".
+    ``problem`` may be None if ``env`` (an :class:`Env`) and the robot spec are given via
+    ``spec=``.  3D problems raise BadInputError (the model is planar).
 
 ``Prediction`` (frozen): ``status`` ("ok" | "unconverged"), ``mode``, ``strategy``,
     ``forces`` {checkpoint: {"phase1".."phase3": N | 0.0 | None}} (Table II shape),
@@ -43,8 +45,10 @@ env=None, spec=None) -> ForceTerms``
     friction of extending an FJM through the bent joints.  ``ForceTerms`` has MX
     expressions ``stage_peak`` (n_stages,) N (smooth max of contact forces per stage),
     ``peak`` N (smooth max over stages), ``mean`` N (mean contact force),
-    ``friction`` N (total FJM extension friction), and ``assign(bends_value)`` to
-    re-assign the wall pieces to a new numeric path between NLP solves.
+    ``friction`` N (total FJM extension friction); the wall/ring assignment is an MX
+    parameter ``parameters`` with numeric value ``parameter_values`` (pass it as the
+    NLP's ``p``), renewed by ``assign(bends_value)`` between NLP solves; ``function()``
+    returns ``Function(b, p) -> [peak, stage_peak, mean, friction]``.
 """
 
 from __future__ import annotations

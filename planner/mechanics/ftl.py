@@ -462,17 +462,21 @@ class FtlSimulator:
             for fi in rest:
                 f = self.fjms[fi - 1]
                 f.jammed = False
-                self.solve_state("release", p.switch_time)
                 d0 = f.depth
                 dist = self.ell - d0
-                if dist > 1e-9:
+                if dist <= 1e-9:
+                    self.solve_state("release", p.switch_time)
+                else:
+                    # release and extension are one state each sub-step (the release alone
+                    # only softens one of four FJMs; its 2 s are added to the first sub-step)
                     # the body does not move while an FJM is extended: one state with the
                     # friction of the whole passage (its span grows to the new depth)
                     steps = max(1, int(math.ceil(self.params.extend_substeps * dist - 1e-9)))
                     for s in range(steps):
                         self.loads = self._friction_loads([fi], +1.0)
                         f.depth = d0 + dist * (s + 1) / steps
-                        self.solve_state("extend", dist * self.L / steps / p.fjm_speed)
+                        self.solve_state("extend", dist * self.L / steps / p.fjm_speed
+                                         + (p.switch_time if s == 0 else 0.0))
                     self.loads = None
                 self._jam(f, ci)
                 self.solve_state("jam", p.switch_time)

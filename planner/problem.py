@@ -20,6 +20,7 @@ import hashlib
 import json
 import math
 import os
+import stat
 import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -39,6 +40,8 @@ SAMPLE_DS = 0.0005
 MAX_MM = 10000.0
 #: Largest robot.segment_count a problem file may ask for.
 MAX_SEGMENTS = 1000
+#: Largest problem file the loader reads, bytes.
+MAX_FILE_BYTES = 10_000_000
 #: Largest mesh file the loader reads, bytes (ASCII STL: roughly 40000 triangles).
 MAX_MESH_BYTES = 10_000_000
 _EPS = 1e-12
@@ -965,8 +968,8 @@ def _read_mesh(ctx, path, p: Path) -> np.ndarray:
     if not is_file:
         ctx.fail(path, f"'{p}' (a directory or special file, not a regular file)", expected)
     if p.stat().st_size > MAX_MESH_BYTES:
-        ctx.fail(path, f"'{p}' ({p.stat().st_size / 1e6:.0f} MB)",
-                 f"a mesh file of at most {MAX_MESH_BYTES / 1e6:.0f} MB",
+        ctx.fail(path, f"'{p}' ({p.stat().st_size / 1e6:.3g} MB)",
+                 f"a mesh file of at most {MAX_MESH_BYTES / 1e6:.3g} MB",
                  "Signed distances to meshes are brute force over triangles: decimate the "
                  "mesh or model the part with box/cylinder/prism solids.")
     try:
@@ -1035,6 +1038,17 @@ def load_problem(path) -> Problem:
     p = Path(path)
     name = str(path)
     try:
+        info = p.stat()
+        if stat.S_ISDIR(info.st_mode):
+            raise IsADirectoryError
+        if not stat.S_ISREG(info.st_mode):
+            raise ProblemFileError(f"{name}: not a regular file (a device, pipe or socket), "
+                                   "expected a problem file (.toml).", file=name)
+        if info.st_size > MAX_FILE_BYTES:
+            raise ProblemFileError(f"{name}: is {info.st_size / 1e6:.3g} MB, expected a problem "
+                                   f"file of at most {MAX_FILE_BYTES / 1e6:.3g} MB (a TOML file "
+                                   "written by hand; put large geometry in mesh files).",
+                                   file=name)
         data_bytes = p.read_bytes()
     except FileNotFoundError:
         raise ProblemFileError(f"{name}: no such problem file. Check the path (problem files "
@@ -1044,8 +1058,8 @@ def load_problem(path) -> Problem:
         raise ProblemFileError(f"{name}: is a directory, expected a problem file (.toml).",
                                file=name) from None
     except OSError as exc:
-        raise ProblemFileError(f"{name}: cannot read the problem file ({exc.strerror}).",
-                               file=name) from None
+        raise ProblemFileError(f"{name}: cannot read the problem file ({exc.strerror or exc}). "
+                               "Check the path and its permissions.", file=name) from None
     try:
         data = tomllib.loads(data_bytes.decode("utf-8"))
     except UnicodeDecodeError:

@@ -625,6 +625,10 @@ def test_mesh_path_outside_the_problem_directory_is_rejected(tmp_path, where):
     msg = ei.value.message
     assert ei.value.field == "obstacle[0].file"
     assert "stays inside its directory" in msg and "self-contained" in msg
+    # the schema says so too where a pattern can (a leading "/" or "..")
+    data = tomllib.loads(f.read_text())
+    errors = list(jsonschema.Draft202012Validator(SCHEMA).iter_errors(data))
+    assert bool(errors) == (not where.startswith("meshes/"))
 
 
 @pytest.mark.parametrize("setup, fragment", [
@@ -650,4 +654,62 @@ def test_obj_face_index_out_of_range_is_a_message(tmp_path):
     (f.parent / "meshes" / "t.obj").write_text(
         "v 0 0 0\nv 1 0 0\nv 0 1 0\nf 1 2 3\nf 1 2 9\nf -7 1 2\nf 1 2 3\n")
     with pytest.raises(ProblemFileError, match="face index out of range"):
+        load_problem(f)
+
+
+def test_regression_device_as_problem_file_was_read_forever():
+    """Bug: load_problem('/dev/zero') called read_bytes() on an endless device (memory
+    exhaustion); now anything that is not a regular file is refused before reading."""
+    with pytest.raises(ProblemFileError, match="not a regular file"):
+        load_problem("/dev/zero")
+
+
+def test_fifo_is_refused_without_blocking(tmp_path):
+    import os
+
+    fifo = tmp_path / "p.toml"
+    os.mkfifo(fifo)
+    with pytest.raises(ProblemFileError, match="not a regular file"):
+        load_problem(fifo)
+
+
+def test_oversized_problem_file_is_refused(tmp_path, monkeypatch):
+    from planner import problem as P
+
+    f = tmp_path / "big.toml"
+    f.write_text("# " + "x" * 2000 + "\n")
+    monkeypatch.setattr(P, "MAX_FILE_BYTES", 1000)
+    with pytest.raises(ProblemFileError, match=r"is 0.002 MB, expected a problem file of at most 0.001 MB"):
+        load_problem(f)
+
+
+@pytest.mark.parametrize("content, fragment", [
+    (b"", "missing field 'format'"),
+    (bytes(range(256)) * 4, "not a text (UTF-8) file"),
+    (b"format = \n", "not valid TOML"),
+    (b"format = 'jsnake-problem/1'\nformat = 'x'\n", "not valid TOML"),
+])
+def test_garbage_files_give_one_line_messages(tmp_path, content, fragment):
+    f = tmp_path / "g.toml"
+    f.write_bytes(content)
+    with pytest.raises(ProblemFileError) as ei:
+        load_problem(f)
+    assert fragment in ei.value.message and ei.value.message.startswith(str(f))
+
+
+def test_symlink_loop_problem_file(tmp_path):
+    a, b = tmp_path / "a.toml", tmp_path / "b.toml"
+    a.symlink_to(b)
+    b.symlink_to(a)
+    with pytest.raises(ProblemFileError, match="cannot read the problem file .*Check the path"):
+        load_problem(a)
+
+
+def test_oversized_mesh_file_is_refused(tmp_path, monkeypatch):
+    from planner import problem as P
+
+    f = _mesh_problem(tmp_path, "meshes/box.stl")
+    _box_stl(f.parent / "meshes" / "box.stl", lo=(-3.0, -3.0, 40.0), hi=(3.0, 3.0, 50.0))
+    monkeypatch.setattr(P, "MAX_MESH_BYTES", 1000)
+    with pytest.raises(ProblemFileError, match=r"a mesh file of at most 0.001 MB\. .*decimate"):
         load_problem(f)

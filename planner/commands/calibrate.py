@@ -74,7 +74,9 @@ def run(args) -> int:
         out = Path(args.output) if args.output else Path(str(default_params_path()))
         _atomic_write(out, json.dumps(params.to_json(), indent=1) + "\n")
         progress(f"wrote {out}")
-    extra = [f"- objective {cost:.3f}; {time.perf_counter() - t0:.0f} s on this machine",
+    what = "report only" if args.report_only else f"fit, {args.max_evals} evaluations max"
+    extra = [f"- objective {cost:.3f} ({what}: {time.perf_counter() - t0:.0f} s on this "
+             "2-core machine)",
              "- reproduce: `uv run jsnake calibrate` (deterministic; the report alone: "
              "`uv run jsnake calibrate --report-only`)"]
     extra += cal.trend_report(rows)

@@ -444,9 +444,11 @@ def segment_clearance(problem, a, b, radius: float) -> np.ndarray:
     """Clearance of capsules: min over each axis a[i]-b[i] ((n, 3) m) of signed distance - radius.
 
     Sampled at <= 0.5 mm along each axis and refined (17 samples within one spacing either
-    side of the coarse minimum), so the result overestimates the exact minimum by at most
-    about 0.03 mm (signed distance is 1-Lipschitz).  Returns (n,) m; < 0 means the capsule
-    of ``radius`` m penetrates a wall.
+    side of the coarse minimum).  Signed distance is 1-Lipschitz, so the result
+    overestimates the exact minimum by at most half the coarse spacing (<= 0.25 mm) in
+    general, and by at most about 0.03 mm when the exact minimum lies within one spacing
+    of the coarse minimum (a single dip along the axis, the usual case).  Returns (n,) m;
+    < 0 means the capsule of ``radius`` m penetrates a wall.
     """
     return prepare(problem).segment_clearance(a, b, radius)
 

@@ -151,7 +151,14 @@ def channel_twists(spec: RobotSpec, directions, kind: str = "tendon"):
     joint's bend direction (``kind`` 'tendon' or 'fjm' picks the azimuths)."""
     _, az = _channel_spec(spec, kind)
     d = np.asarray(directions, dtype=float)
-    return np.mod(az - d[..., None], _TWO_PI)
+    return _wrap_2pi(az - d[..., None])
+
+
+def _wrap_2pi(a):
+    """Angles (rad) wrapped to [0, 2 pi): ``np.mod`` alone returns exactly 2 pi for tiny
+    negative inputs (``mod(-1e-17, 2 pi)`` rounds up to 2 pi)."""
+    w = np.mod(a, _TWO_PI)
+    return np.where(w >= _TWO_PI, 0.0, w)
 
 
 def channel_lengths(spec: RobotSpec, bends, directions, kind: str = "tendon"):
@@ -346,10 +353,7 @@ def from_bend_vector(b):
     direction (...,) in [0, 2 pi)); direction is 0 where the bend is 0."""
     b = np.asarray(b, dtype=float)
     bend = np.hypot(b[..., 0], b[..., 1])
-    direction = np.mod(np.arctan2(b[..., 1], b[..., 0]), _TWO_PI)
-    direction = np.where(bend > 0, direction, 0.0)
-    # mod can return 2 pi for tiny negative angles
-    direction = np.where(direction >= _TWO_PI, 0.0, direction)
+    direction = np.where(bend > 0, _wrap_2pi(np.arctan2(b[..., 1], b[..., 0])), 0.0)
     return bend, direction
 
 

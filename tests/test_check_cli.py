@@ -189,3 +189,26 @@ def test_check_as_subprocess_has_no_traceback():
                           capture_output=True, text=True, cwd=ROOT, timeout=120)
     assert good.returncode == 0, good.stderr
     assert "borescope_3d.toml: OK" in good.stdout
+
+
+@pytest.mark.parametrize("make, fragment", [
+    (lambda d: d / "missing_dir", "no such problem file"),
+    (lambda d: d, "is a directory"),
+    (lambda d: Path("/dev/zero"), "not a regular file"),
+    (lambda d: (d / "bin.toml", (d / "bin.toml").write_bytes(bytes(range(256))))[0],
+     "not a text (UTF-8) file"),
+    (lambda d: (d / "big.toml", (d / "big.toml").write_text(
+        (ROOT / "problems" / "c_gentle.toml").read_text().replace(
+            "margin_mm = 0.5", "margin_mm = 1" + "0" * 400)))[0],
+     "field 'margin_mm' is an integer of 401 digits"),
+    (lambda d: (d / "nan.toml", (d / "nan.toml").write_text(
+        (ROOT / "problems" / "c_gentle.toml").read_text().replace(
+            "signed_bends_deg = [0, 0,", "signed_bends_deg = [nan, 0,")))[0],
+     "field 'reference.signed_bends_deg' is [nan, 0"),
+])
+def test_check_nasty_inputs_exit_2_with_one_line(tmp_path, capsys, make, fragment):
+    path = make(tmp_path)
+    assert main(["check", str(path)]) == 2
+    out, err = capsys.readouterr()
+    assert out == "" and err.startswith("jsnake check: error: ")
+    assert fragment in err and err.count("\n") == 1 and "Traceback" not in err

@@ -242,11 +242,18 @@ def test_segment_clearance_finds_interior_minimum_within_tolerance():
     assert exact - 1e-15 <= clear <= exact + 3e-5
 
 
-def test_chain_clearance_equals_segment_clearance():
-    p = load_problem(ROOT / "problems" / "s_sharp.toml")
-    _, pts, _ = p.centreline(ds=0.015)
-    np.testing.assert_allclose(geometry.chain_clearance(p, pts, 0.0075),
-                               geometry.segment_clearance(p, pts[:-1], pts[1:], 0.0075))
+def test_chain_clearance_closed_form():
+    """Consecutive points as capsules (closed form, not the implementation again): a chain
+    3 mm off the axis of the 10 mm tube has clearance 10 - 3 - 7.5 = -0.5 mm per capsule;
+    a zigzag between x = +2 mm and x = -2 mm is worst at its vertices, 0.5 mm."""
+    z = np.linspace(0.01, 0.09, 6)
+    off = np.stack([np.full(6, 0.003), np.zeros(6), z], axis=1)
+    np.testing.assert_allclose(geometry.chain_clearance(STRAIGHT, off, 0.0075),
+                               np.full(5, -0.0005), atol=1e-15)
+    zig = np.stack([0.002 * (-1.0) ** np.arange(6), np.zeros(6), z], axis=1)
+    clear = geometry.chain_clearance(STRAIGHT, zig, 0.0075)
+    assert clear.shape == (5,)
+    np.testing.assert_allclose(clear, np.full(5, 0.0005), atol=1e-15)
 
 
 # ----------------------------------------------------------------------------- pieces / CasADi

@@ -608,3 +608,14 @@ def test_negative_bend_is_opposite_direction(bend, gamma, twist):
                                K.joint_rotation(bend, gamma + math.pi), atol=1e-15)
     np.testing.assert_allclose(K.joint_offset(-bend, gamma, R_CAP),
                                K.joint_offset(bend, gamma + math.pi, R_CAP), atol=1e-17)
+
+
+def test_regression_channel_twists_returned_exactly_2pi():
+    """Bug: channel_twists used np.mod alone, and mod(0 - 1e-17, 2 pi) rounds to exactly
+    2 pi, outside the documented [0, 2 pi) (tendon 1 at a bend direction of 1e-17 rad)."""
+    tw = K.channel_twists(S, np.array([1e-17, -1e-17, 2 * math.pi]), "tendon")
+    assert tw.min() >= 0 and tw.max() < 2 * math.pi
+    assert tw[0, 0] == 0.0 and tw[2, 0] == 0.0
+    np.testing.assert_allclose(tw[1, 0], 1e-17, atol=0)
+    _, g = K.from_bend_vector(np.array([[1.0, -1e-300], [1.0, -1e-17]]))
+    assert np.all((g >= 0) & (g < 2 * math.pi))

@@ -34,8 +34,8 @@ BOUNDS = {
     "fjm_friction_per_rad": (1e-3, 20.0),
     "fjm_offset_friction": (1.0, 2e4),
     "steer_error": (1e-3, 0.2),
-    "tendon_coupling": (1e-3, 1.0),
     "paper_rig_clearance": (1e-4, 0.006),
+    "k_tendon": (5e3, 1e6),
 }
 
 
@@ -226,7 +226,7 @@ def lambda_report(params, problems_dir=None) -> list[str]:
     from .problem import load_problem
     ideal = params.with_values(k_jammed=50.0, k_body=1e-4, steer_error=0.0,
                                fjm_friction_per_rad=0.0, fjm_offset_friction=0.0,
-                               tendon_coupling=0.0, k_steer=100.0, mu_wall=0.0)
+                               k_tendon=1e6, mu_wall=0.0)
     lines = ["", "## Shape conservation: lambda_FTL after 4 segments (Sec. V-A, Fig. 3 D)", "",
              "| channel | model | ideal FTL body | paper range |", "|---|---|---|---|"]
     for name in ("c_gentle.toml", "s_sharp.toml", "spiral_sharp.toml"):

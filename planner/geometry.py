@@ -1,7 +1,8 @@
 """Signed distance to the free-space boundary of a problem, in numpy and CasADi.
 
 Free space = union(tube interiors, chamber interiors) minus obstacles (including
-checkpoint rings, which are material where they are narrower than the tube).
+checkpoint rings, which are material where they are narrower than the tube: an annulus
+from the ring's inner radius to ``RING_WALL`` beyond the tube wall).
 A tube is the set of points within ``radius(s)`` of its centreline: a union of
 swept discs around straight segments and circular arcs (helices are sampled
 into segments at 2 deg), so its ends are rounded; a tapered piece is a cone
@@ -173,7 +174,13 @@ class GeometryCache:
     def segment_clearance(self, a, b, radius: float) -> np.ndarray:
         a = _pts(a)
         b = _pts(b)
+        if a.shape[0] != b.shape[0] and 1 not in (a.shape[0], b.shape[0]):
+            raise ValueError(f"segment ends a and b must have the same shape, got {a.shape} "
+                             f"and {b.shape}")
+        a, b = np.broadcast_arrays(a, b)
         n = a.shape[0]
+        if n == 0:
+            return np.zeros(0)
         L = np.linalg.norm(b - a, axis=1)
         k = max(2, int(math.ceil(float(L.max(initial=0.0)) / CLEARANCE_DS)) + 1)
         t = np.linspace(0.0, 1.0, k)

@@ -46,12 +46,17 @@ Formulation
   3D problems (the mechanics model is planar) use :class:`ClearanceForceModel`,
   a smooth wall-proximity stand-in, and say so in the plan.
 * **Discrete choices**: candidate partitions from a segmented-least-squares DP over
-  the designed bends at several cycle prices (plus one slot per cycle), screened
-  with one linearisation shared by all (each a warm-started NLP), the best two
-  refined; ``partitions="exhaustive"`` enumerates every composition (``bench/plan.md``
-  compares them).  The CasADi core cannot see the FJM order or how one tendon
-  command steers several joints, so :func:`choose_by_simulation` decides between the
-  refined candidates and among ES1..ES4 with the full simulation
+  the designed bends at several cycle prices (plus one slot per cycle), then a
+  first-improvement local search (merge / split / shift one slot between
+  neighbouring cycles; ``local_rounds``), all screened with one linearisation
+  shared by all (each a warm-started NLP); the best two are refined.
+  ``partitions="exhaustive"`` enumerates every composition.  Measured on S-sharp
+  (``bench/plan.md``): the DP alone (3 candidates) is far from the exhaustive
+  optimum (1490 candidates, ~2 orders of magnitude slower); the local search
+  closes part of the gap at ~20 more solves.  The CasADi core cannot see the FJM
+  order or how one tendon command steers several joints, so
+  :func:`choose_by_simulation` decides between the refined candidates (and the naive
+  plan) and among ES1..ES4 with the full simulation
   (``planner.mechanics.simulate``): exact enumeration of 4 orders, cheaper and
   simpler than a mixed-integer solve (the notes measured bonmin's B-BB slower than
   enumerating the 4 NLPs, its other algorithms infeasible on this nonconvex class).
@@ -1085,6 +1090,48 @@ def candidate_partitions(bend_sets, max_len: int, prices=None) -> list[tuple[int
     return sorted(seen, key=len, reverse=True)
 
 
+def partition_neighbours(partition, max_len: int) -> list[tuple[int, ...]]:
+    """Partitions one move away: two adjacent cycles merged (if <= max_len) or one cycle
+    split in two (every split point)."""
+    p = list(partition)
+    out = []
+    for i in range(len(p) - 1):
+        if p[i] + p[i + 1] <= max_len:
+            out.append(tuple(p[:i] + [p[i] + p[i + 1]] + p[i + 2:]))
+    for i, k in enumerate(p):
+        for a in range(1, k):
+            out.append(tuple(p[:i] + [a, k - a] + p[i + 1:]))
+    for i in range(len(p) - 1):          # shift one slot between neighbours
+        for d in (-1, 1):
+            a, b = p[i] + d, p[i + 1] - d
+            if 1 <= a <= max_len and 1 <= b <= max_len:
+                out.append(tuple(p[:i] + [a, b] + p[i + 2:]))
+    return list(dict.fromkeys(q for q in out if q != tuple(p)))
+
+
+def local_partition_search(nlp: ChainNLP, best: SolveRecord, seen: dict, strategy: str,
+                           max_len: int, fparams=None, rounds: int = 2):
+    """First-improvement local search over partitions from ``best``: merge, split and
+    shift moves (:func:`partition_neighbours`), each a warm-started screening solve
+    (one linearisation, ``fparams``).  ``seen`` maps partition -> SolveRecord and is
+    updated.  Returns (best record, number of new solves)."""
+    n_new = 0
+    for _ in range(max(0, int(rounds))):
+        improved = False
+        for q in partition_neighbours(best.partition, max_len):
+            if q in seen:
+                continue
+            rec = nlp.solve(q, strategy, x0=best.x, max_outer=1, fparams=fparams)
+            seen[q] = rec
+            n_new += 1
+            if rec.success and rec.total < best.total - 1e-9:
+                best = rec
+                improved = True
+        if not improved:
+            break
+    return best, n_new
+
+
 def cycles_from_bends(bends, partition, dim: int, order: tuple[int, ...]) -> list[Cycle]:
     """Cycle list from per-slot bends (2D signed (n,), 3D vectors (n, 2)) and a partition."""
     b = np.asarray(bends, float)
@@ -1193,7 +1240,7 @@ def optimize(problem, search_result=None, mode: str = "fjm", solver: str = "ipop
              weights: Weights | None = None, force_model: ForceModel | None = None,
              solver_options: dict | None = None, warm_bends=None, simulate: bool = True,
              raise_on_failure: bool = True, progress=None, nlp: ChainNLP | None = None,
-             refine_top: int = 2) -> OptimizeResult:
+             refine_top: int = 2, local_rounds: int = 1) -> OptimizeResult:
     """Optimise bends, cycle partition and FJM order of a plan (module docstring).
 
     Parameters
@@ -1283,6 +1330,14 @@ def optimize(problem, search_result=None, mode: str = "fjm", solver: str = "ipop
                 f"{rec.force_peak_mN:.1f} mN, {rec.solve_time_s * 1e3:.0f} ms")
     screened.sort(key=lambda r: r.total)
     best: SolveRecord | None = screened[0] if screened else None
+    if best is not None and local_rounds > 0 and partitions == "dp":
+        seen = {r.partition: r for r in records}
+        best, n_ls = local_partition_search(nlp, best, seen, first, kmax, fpar0,
+                                            rounds=local_rounds)
+        records.extend(r for r in seen.values() if r not in records)
+        screened = sorted([r for r in seen.values() if r.success], key=lambda r: r.total)
+        say(f"local search over partitions: {n_ls} more candidates, best "
+            f"{list(best.partition)}")
     # stage 2: refine the best few with the full trust-region loop
     refined: list[SolveRecord] = []
     if fm.sequential:

@@ -515,10 +515,13 @@ def _bounds(arrs: Sequence[np.ndarray], pad: float) -> tuple[np.ndarray, np.ndar
 
 
 def draw_workspace(ax, problem, plan: Mapping, view: tuple[str, int, int], *,
-                   steps: Sequence[int] | None = None, shade_material: bool = True) -> dict:
+                   steps: Sequence[int] | None = None, shade_material: bool = True,
+                   bodies: Mapping[str, np.ndarray] | None = None) -> dict:
     """Draw walls, obstacles, checkpoints, goal, path and the body at ``steps`` on ``ax``.
 
     view: (label, i, j): world axes shown horizontally (i) and vertically (j).
+    bodies: mode -> predicted body axis at the end of the execution ((K, 2|3) m, e.g.
+        the last state of ``planner.mechanics.simulate``), drawn dashed per mode.
     Returns {"checkpoints": [names], "legend": [labels], "notes": [...]}.
     """
     label, i, j = view
@@ -634,6 +637,16 @@ def draw_workspace(ax, problem, plan: Mapping, view: tuple[str, int, int], *,
         ax.plot(pts2[:, 0], pts2[:, 1], "-o", color="#d62728", lw=1.4, ms=3, zorder=7,
                 label="planned path (joint points)")
         legend.setdefault("planned path", True)
+        for mode, b in (bodies or {}).items():
+            b = _mm(np.asarray(b, dtype=float))
+            if b.ndim != 2 or len(b) < 2:
+                continue
+            b2 = b[:, [i, j]] if b.shape[1] >= 3 else (b[:, :2] if (i, j) == (0, 1) else None)
+            if b2 is None:
+                continue
+            ax.plot(b2[:, 0], b2[:, 1], ls=(0, (5, 2)), lw=1.6, zorder=7.5,
+                    color={"fjm": "#0b6e0b", "tdcr": "#8b0000"}.get(mode, "black"),
+                    label=f"predicted body axis at the end, {MODE_LABELS.get(mode, mode)}")
     elif len(pts2) < 2:
         notes.append("plan has no path points")
 
@@ -847,7 +860,8 @@ def _info_lines(plan: Mapping, problem, predictions: Mapping[str, Mapping],
 # --------------------------------------------------------------------------- the preview
 def build_preview(plan: Mapping, problem, *, compare: Mapping[str, Mapping] | None = None,
                   steps: Sequence[int] | None = None, title: str | None = None,
-                  missing: str | None = None) -> tuple[Figure, FigureManifest]:
+                  missing: str | None = None, bodies: Mapping[str, np.ndarray] | None = None
+                  ) -> tuple[Figure, FigureManifest]:
     """Build the one-figure preview of a plan.
 
     plan: plan dict in the DESIGN.md shape (mm, deg, mN, s).
@@ -859,6 +873,8 @@ def build_preview(plan: Mapping, problem, *, compare: Mapping[str, Mapping] | No
         default one per cycle.
     missing: why a prediction is missing (e.g. the mechanics model's refusal), shown
         in the force panel.
+    bodies: mode -> the predicted body axis at the end ((K, 2|3) m), drawn dashed in
+        the workspace so the predicted shape can be compared with the plan.
 
     Panels: workspace (one view in 2D, two orthogonal views in 3D), joint bends
     with the 10°/15° limit lines, predicted force per checkpoint and phase
@@ -911,7 +927,7 @@ def build_preview(plan: Mapping, problem, *, compare: Mapping[str, Mapping] | No
     ws_legend: list[str] = []
     handles_all, labels_all = [], []
     for ax, view in zip(ws_axes, views, strict=True):
-        info = draw_workspace(ax, problem, plan, view, steps=steps)
+        info = draw_workspace(ax, problem, plan, view, steps=steps, bodies=bodies)
         t = f"workspace, {view[0]} view" + (" (projection)" if dim == 3 else "")
         ax.set_title(t, fontsize=11)
         axes_titles[f"workspace:{view[0]}"] = t

@@ -433,8 +433,8 @@ class _Table:
 
     def vec(self, key, default=_REQUIRED, *, unit=False, mm=True):
         """A position (mm -> m) or a direction (unit=True, normalised) as a (3,) array."""
-        return _vec(self.ctx, self.p(key), self.raw(key, default, _vec_expected(self.ctx, unit, mm)),
-                    unit=unit, mm=mm, default=default)
+        found = self.raw(key, default, _vec_expected(self.ctx, unit, mm))
+        return _vec(self.ctx, self.p(key), found, unit=unit, mm=mm, default=default)
 
     def table(self, key, known, default=_REQUIRED):
         v = self.raw(key, default, "a table")
@@ -542,17 +542,28 @@ def _check_diameter(ctx, path, diameter_m, robot: RobotSpec):
 
 
 def _piece_radii(ctx, tb: _Table, st: _State, robot):
-    r0 = st.radius
-    if tb.has("inner_diameter_mm"):
-        d0 = units.mm_to_m(tb.num("inner_diameter_mm", positive=True, unit="mm"))
-        _check_diameter(ctx, tb.p("inner_diameter_mm"), d0, robot)
-        r0 = 0.5 * d0
-    r1 = r0
-    if tb.has("end_inner_diameter_mm"):
-        d1 = units.mm_to_m(tb.num("end_inner_diameter_mm", positive=True, unit="mm"))
-        _check_diameter(ctx, tb.p("end_inner_diameter_mm"), d1, robot)
-        r1 = 0.5 * d1
-    return r0, r1
+    """(start, end) inner radius of a piece, m: ``inner_diameter_mm`` (default: the
+    current radius) and ``end_inner_diameter_mm`` (default: the start)."""
+    r = st.radius
+    radii = []
+    for key in ("inner_diameter_mm", "end_inner_diameter_mm"):
+        if tb.has(key):
+            d = units.mm_to_m(tb.num(key, positive=True, unit="mm"))
+            _check_diameter(ctx, tb.p(key), d, robot)
+            r = 0.5 * d
+        radii.append(r)
+    return radii[0], radii[1]
+
+
+def _check_fold(ctx, path, given, curvature_radius, tube_radius):
+    """A centreline bent tighter than the tube's inner radius folds the tube onto itself."""
+    if curvature_radius < tube_radius - 1e-12:
+        ctx.fail(path, f"{units.m_to_mm(given):g} mm",
+                 "a centreline radius of curvature of at least the tube's inner radius "
+                 f"{units.m_to_mm(tube_radius):g} mm (this piece curves with radius "
+                 f"{units.m_to_mm(curvature_radius):.3g} mm)",
+                 "A tighter centreline folds the tube onto itself: make the piece wider "
+                 "or the tube narrower.")
 
 
 def _turn_vector(ctx, tb: _Table, st: _State):
@@ -636,10 +647,7 @@ def _build_piece(ctx, raw, path, st: _State, prims, robot, ci, pi):
                      "Give the turn's side with 'turn' / 'direction_deg', not a sign.")
         m = _turn_vector(ctx, tb, st)
         st.radius = r0
-        if R < r0:
-            ctx.fail(tb.p("radius_mm"), f"{units.m_to_mm(R):g} mm",
-                     f"at least the tube's inner radius {units.m_to_mm(r0):g} mm "
-                     "(a tighter centreline folds the tube onto itself)")
+        _check_fold(ctx, tb.p("radius_mm"), R, R, max(r0, r1))
         _add_arc(prims, st, m, R, units.deg_to_rad(ang), r1, path, ci, pi)
         params = {"radius": R, "angle": units.deg_to_rad(ang)}
     elif kind == "helix":
@@ -651,6 +659,8 @@ def _build_piece(ctx, raw, path, st: _State, prims, robot, ci, pi):
         ang = units.deg_to_rad(tb.num("angle_deg", positive=True, hi=7200.0,
                                       unit="deg, at most 20 turns"))
         hand = tb.str_("handedness", "right", choices=("right", "left"))
+        c = pitch / (2 * math.pi)
+        _check_fold(ctx, tb.p("radius_mm"), R, (R * R + c * c) / R, max(r0, r1))
         m = _turn_vector(ctx, tb, st)
         st.radius = r0
         _build_helix(st, prims, m, R, pitch, ang, hand, r1, path, ci, pi)
@@ -709,6 +719,8 @@ def _build_polyline(ctx, tb: _Table, st: _State, prims, robot, path, ci, pi):
     corner = units.mm_to_m(tb.num("corner_radius_mm", 0.0, nonneg=True, unit="mm"))
     verts = [st.p.copy()] + pts
     vrad = [st.radius] + radii
+    if corner > 0:
+        _check_fold(ctx, tb.p("corner_radius_mm"), corner, corner, max(vrad))
     # drop a first point that repeats the current end
     first = 1                                   # index in verts of points_mm[0]
     if np.linalg.norm(verts[1] - verts[0]) < 1e-9:
@@ -900,8 +912,13 @@ def _build_solid(ctx, raw, path, cls, allowed):
                      "Copy the mesh next to the problem file (or below it) and give that "
                      "relative path, so the problem is self-contained.")
         p = ctx.base_dir / p
-    tris = _read_mesh(ctx, tb.p("file"), p)
-    tris = units.mm_to_m(tris * scale)
+    tris = _read_mesh(ctx, tb.p("file"), p) * scale
+    extent = float(np.abs(tris).max()) if np.all(np.isfinite(tris)) else math.inf
+    if extent > MAX_MM:
+        ctx.fail(tb.p("scale"), f"{scale!r}", f"a scale that keeps the mesh within "
+                 f"+-{MAX_MM:g} mm (scaled, it reaches {extent:.3g} mm)",
+                 "The mesh file's units times scale must be mm: check the scale.")
+    tris = units.mm_to_m(tris)
     if offset is not None:
         tris = tris + offset[None, None, :]
     from .geometry import MeshSDF  # local import: geometry imports this module

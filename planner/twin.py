@@ -3,7 +3,7 @@
 The quasi-static mechanics model (:mod:`planner.mechanics`) is our own; this
 module checks it against a physics engine nobody here wrote.  It builds an MJCF
 model of the robot in the problem's channel, replays the FTL cycles (paper
-Fig. 1 A2, steps 1-8) or a compiled hardware schedule, and measures the wall
+Fig. 1 A2, steps 1-8) of a plan, and measures the wall
 forces on the checkpoint rings the way the paper's rig does (Sec. V-B: single-
 axis sensors on three 20 mm rings, per-segment mean force while passing,
 highest per phase).
@@ -26,11 +26,12 @@ The model (all SI: m, rad, N, s; see ``docs/twin.md`` for the rationale)
   Joint ``j`` is the joint at the proximal end of body segment ``j`` (``j = 0``
   is the head's joint, ``j = N-1`` joins the base carrier).
 * **Walls.**  2D tubes become short thin boxes along both walls (inner faces on
-  the wall line, chords of <= ``wall_spacing``); the part of the wall inside a
-  checkpoint ring's axial thickness is replaced by the ring's own boxes at the
-  ring's inner radius, so every touch of a ring is a contact with a ring geom.
-  Behind the entry a frictionless straight guide (the actuator pack) holds the
-  not-yet-inserted segments straight.
+  the wall line, chords of <= ``wall_spacing``).  A ring coaxial with its tube takes
+  over the wall chords inside its thickness; a ring narrower than the tube (the
+  paper rig: walls widened by the fitted ``paper_rig_clearance``) is a rounded
+  capsule lip per side.  Every touch of a ring is a contact with a ring geom.
+  Behind the entry the not-yet-deployed joints are locked and their segments ride in
+  a frictionless straight guide (the quasi-static model's rigid stub).
 * **FJM jamming.**  Every FJM ``i`` is tracked as an object of its own: its
   insertion (tip position along the body), whether it is jammed, and, while
   jammed, the joint angles it captured at the moment of jamming, stored along
@@ -41,15 +42,18 @@ The model (all SI: m, rad, N, s; see ``docs/twin.md`` for the rationale)
   jammed under-bent keeps the error.  Released FJMs and the body add springs
   of their (low) stiffness towards straight.  Stiffness and friction are the
   quasi-static model's calibrated parameters (:func:`params_from_mechanics`).
-* **Tendons.**  One net tendon coordinate ``p = rho_t * sum_j q_j`` (the
-  linearised eq. (1) in-plane passage length: left tendon shortens by
-  ``rho_t q`` per joint) driven by a position actuator while steering and
-  loose otherwise (Sec. III-C: "the tendons remain loose").  The distribution of
-  a pull over the joints is therefore decided by the physics (stiffness of the
-  jammed joints, walls), not prescribed.
-* **Quasi-statics.**  Masses are scaled up (joint armature) and the motion is
-  slow and damped; ring forces are low-pass filtered (centred moving average)
-  before aggregation; MuJoCo's warning counters (``data.warning``) fail the run.
+* **Tendons.**  The quasi-static model's steering law (a position-controlled,
+  compliant tendon drive: tension ``T = k_steer / rho_t * sp(target - mean head
+  bend)``, tendon_coupling * T on the non-head joints), applied as generalised
+  torques with the exact eq. (1) moment arm ``r sin(alpha - q/2)`` on both hinges of
+  each rolling joint; loose outside steering in FJM mode (Sec. III-C).
+* **Walls and friction.**  True Coulomb contact friction ``mu_wall``; the FJM channel
+  friction as the model's dead loads while an FJM slides through the body.
+* **Quasi-statics.**  Light segments, damped joints and slow, smooth motions; ring
+  forces are low-pass filtered (centred moving average) before aggregation with
+  :func:`planner.metrics.force_table`; MuJoCo's warning counters (``data.warning``)
+  fail the run.  ``docs/twin.md`` lists every choice and where the twin and the
+  quasi-static model disagree.
 """
 
 from __future__ import annotations
@@ -632,6 +636,8 @@ class TwinSim:
         # tendon state: tension T >= 0 on side sigma; steering of the k head joints
         self.T = 0.0
         self.sigma = 1.0
+        self.tendon_pull = 0.0
+        self.mode = "fjm"
         self.steer_on = False
         self.steer_k = 1
         self.steer_target = 0.0
@@ -708,8 +714,13 @@ class TwinSim:
         including the tendon drive's while it pulls (quasi-static settling)."""
         kd = self.kh.copy()
         ks = getattr(self.mech, "k_steer", None)
-        if self.steer_on and ks is not None and self.T > 0.0:
-            kd[: self.steer_k] += 2.0 * float(ks) * self.st.drive_damping ** 2
+        kt = getattr(self.mech, "k_tendon", None)
+        if self.steer_on and self.T > 0.0:
+            if kt is not None:            # the taut tendon is a spring on every joint
+                rho = self.spec.tendon_radial
+                kd += 2.0 * float(kt) * rho * rho * self._coupling() * self.st.drive_damping ** 2
+            elif ks is not None:
+                kd[: self.steer_k] += 2.0 * float(ks) * self.st.drive_damping ** 2
         damp = 2.0 * self.st.damping_ratio * np.sqrt(kd * self.hinge_inertia)
         self.m.dof_damping[self.va] = damp
         self.m.dof_damping[self.vb] = damp
@@ -723,13 +734,26 @@ class TwinSim:
         caps touch at the tendon channel: 15 deg for the prototype)."""
         if self.T <= 0.0:
             return np.zeros(self.N)
-        tc = np.where(self.deployed_mask(), float(self.mech.tendon_coupling), 0.0)
-        tc[: self.steer_k] = 1.0
+        tc = self._coupling()
         q = self.joint_angles()
         arm = self.spec.cap_radius * np.sin(self.spec.tendon_polar - 0.5 * self.sigma * q)
         # beyond q = 2 alpha the outlets touch: the arm is zero, never negative (a negative
         # arm would let the tendon push the joint further open past the cap contact)
         return self.sigma * self.T * tc * np.maximum(arm, 0.0)
+
+    def _coupling(self) -> np.ndarray:
+        """(N,) share of the tension acting on each joint: tendon_coupling on every
+        deployed joint for a length-controlled tendon (it runs through all of them),
+        else 1 on the steered head joints and tendon_coupling on the others."""
+        tc = np.where(self.deployed_mask(), float(self.mech.tendon_coupling), 0.0)
+        if getattr(self.mech, "k_tendon", None) is None:
+            tc[: self.steer_k] = 1.0
+        return tc
+
+    def _passage(self, q) -> np.ndarray:
+        """In-plane passage length (m) of the active tendon at joint bends q (eq. 1)."""
+        r, a = self.spec.cap_radius, self.spec.tendon_polar
+        return 2 * r * (1 - np.cos(a - self.sigma * np.asarray(q, float) / 2))
 
     def _steer_update(self) -> None:
         """Tendon tension while steering (the quasi-static model's steering law).
@@ -739,6 +763,15 @@ class TwinSim:
         positive part (a tendon cannot push).  Without it (older parameter sets): the
         tension is integrated until the mean head bend reaches the target exactly."""
         if not self.steer_on:
+            return
+        kt = getattr(self.mech, "k_tendon", None)
+        if kt is not None:
+            # length-controlled tendon: T = kt sp(sum_i c_i (l(q_i) - l(0)) + pull)
+            c = self._coupling()
+            x = float(np.sum(c * (self._passage(self.joint_angles()) - self._passage(0.0))))
+            x += self.tendon_pull
+            self.T = min(float(kt) * max(x, 0.0), self.st.tendon_max)
+            self.max_tension = max(self.max_tension, self.T)
             return
         k = self.steer_k
         qh = float(self.joint_angles()[:k].mean())
@@ -854,9 +887,9 @@ class TwinSim:
 
     def finish_records(self) -> None:
         """Phase and passing mask of every record (vectorised, after the run): the phase
-        from the tip's route arc length (1 + rings after the first that the tip has
-        reached), passing = the ring lies between the segment's poles (+- half its
-        thickness) along the route, as in the quasi-static model."""
+        from the tip's route arc length (1 + rings after the first whose thickness the
+        tip has entered), passing = the ring lies between the segment's poles (+- half
+        its thickness) along the route, both as in the quasi-static model."""
         R = self.records
         if not R:
             return
@@ -866,7 +899,8 @@ class TwinSim:
         s_p = _project_s(self._route, prox.reshape(-1, 3)).reshape(T, N)
         s_d = _project_s(self._route, dist.reshape(-1, 3)).reshape(T, N)
         cps = self.problem.checkpoints
-        phase = 1 + sum((s_d[:, 0] >= cp.s - 1e-9).astype(int) for cp in cps[1:])
+        phase = 1 + sum((s_d[:, 0] >= cp.s - 0.5 * float(cp.thickness)).astype(int)
+                        for cp in cps[1:])
         dep = (np.array([r.inserted for r in R])[:, None] - 1.0 - np.arange(N)[None, :]) \
             > -1e-6
         for t, r in enumerate(R):
@@ -1005,6 +1039,9 @@ class TwinSim:
         ``signed_target`` rad and hold it (tension controlled)."""
         e = float(self.mech.steer_error)
         target = (1.0 - e) * float(signed_target)
+        if getattr(self.mech, "k_tendon", None) is not None:
+            self._steer_length(target, int(k))
+            return
         self.sigma = 1.0 if target >= 0 else -1.0     # the tendon on the target's side
         self.steer_k = int(k)
         start = float(self.joint_angles()[: int(k)].mean())
@@ -1019,6 +1056,49 @@ class TwinSim:
 
         self._run("steer", self.st.steer_time, self.mech.steer_time, on_step)
         self.steer_target = target
+        self.settle()
+
+    def _steer_length(self, target: float, k: int) -> None:
+        """Length-controlled steer (the quasi-static model's law): the motor draws the
+        tendon of the bend side in by the eq. (1) length change that takes the ``k`` head
+        joints from their current angles to ``target``, starting from the tendon just taut
+        at the current shape; the achieved bend follows from the physics.  A straight
+        target needs no tendon in FJM mode; tendon-only keeps holding the body."""
+        self.steer_k = int(k)
+        if abs(target) <= 1e-12:
+            if self.mode == "fjm" or not self.steer_on:
+                self.steer_on = False
+                self.T = 0.0
+                self.update_springs()
+                self._run("steer", self.st.steer_time, self.mech.steer_time)
+                self.settle()
+                return
+            sigma = self.sigma
+        else:
+            sigma = 1.0 if target >= 0 else -1.0
+        if sigma != self.sigma:
+            self.T = 0.0
+        self.sigma = sigma
+        q = self.joint_angles()
+        qa = q.copy()
+        qa[: self.steer_k] = target
+        c = self._coupling()
+        l0 = self._passage(0.0)
+        pull_end = -float(np.sum(c * (self._passage(qa) - l0)))
+        pull_taut = -float(np.sum(c * (self._passage(q) - l0)))
+        # the motor moves at a finite speed: from the current tension (or just taut) to
+        # the final pull
+        start = self.tendon_pull if (self.steer_on and self.T > 0.0) else pull_taut
+        self.steer_on = True
+        self.update_springs()
+        n = self._nsteps(self.st.steer_time)
+        n_ramp = max(1, int(0.7 * n))
+
+        def on_step(i):
+            self.tendon_pull = start + (pull_end - start) * min(1.0, (i + 1) / n_ramp)
+
+        self._run("steer", self.st.steer_time, self.mech.steer_time, on_step)
+        self.tendon_pull = pull_end
         self.settle()
 
     def slack(self) -> None:
@@ -1102,6 +1182,7 @@ def run_cycles(sim: TwinSim, cycles, mode: str, progress=None) -> None:
     Tendon-only mode: the FJMs are absent; advance, then steer and hold the new head.
     """
     fjm = mode == "fjm"
+    sim.mode = mode
     for i, f in enumerate(sim.fjms):
         f.ext = 0.0
         f.inserted = fjm

@@ -446,3 +446,32 @@ def test_regression_casadi_arc_taper_wrapped_beyond_180_deg():
     val = float(_casadi_fn(p, 1)(centre[0])[0])
     cosa = 1.0 / math.sqrt(1.0 + (0.004 / pr.length) ** 2)
     assert val == pytest.approx(rad[0] * cosa, abs=1e-9)
+
+
+def test_tube_chamber_seam_closed_form():
+    """A 20 mm tube (z = 0..100 mm) opening into a sphere chamber (centre z = 120 mm,
+    radius 25 mm; the tube wall meets it at z = 120 - sqrt(525) = 97.087 mm).  Union =
+    max of the two signed distances, exact at these points (closed forms in mm):
+    on the axis at z = 97 the tube wall (10) is nearer than the sphere's far side;
+    at rho = 9.9, z = 98 the sphere wall beside the mouth is nearest, 25 - |(9.9, 22)|;
+    in material beside the seam (rho = 11, z = 96) the nearest free point is on the tube,
+    -(11 - 10) = -1; inside the chamber past the mouth, the sphere alone decides."""
+    p = _problem([{"kind": "straight", "length_mm": 100.0}],
+                 chambers=[{"shape": "sphere", "center_mm": [0, 0, 120], "radius_mm": 25.0}],
+                 goal={"position_mm": [0, 0, 120], "tolerance_mm": 2.0})
+    q = np.array([[0.0, 0.0, 0.097], [0.0099, 0.0, 0.098], [0.011, 0.0, 0.096],
+                  [0.0, 0.015, 0.125]])
+    want = [0.010, 0.025 - math.hypot(0.0099, 0.022), -0.001,
+            0.025 - math.hypot(0.015, 0.005)]
+    np.testing.assert_allclose(geometry.signed_distance(p, q), want, atol=1e-15)
+
+
+def test_regression_empty_chain_clearance_raised():
+    """Bug: chain_clearance of a single point (no capsules) raised "cannot reshape array of
+    size 0"; now it is an empty (0,) array, and mismatched ends are a clear ValueError."""
+    assert geometry.chain_clearance(STRAIGHT, np.zeros((1, 3)), 0.0075).shape == (0,)
+    assert geometry.segment_clearance(STRAIGHT, np.zeros((0, 3)), np.zeros((0, 3)),
+                                      0.0075).shape == (0,)
+    assert geometry.signed_distance(STRAIGHT, np.zeros((0, 3))).shape == (0,)
+    with pytest.raises(ValueError, match="same shape"):
+        geometry.segment_clearance(STRAIGHT, np.zeros((2, 3)), np.zeros((3, 3)), 0.0075)

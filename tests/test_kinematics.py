@@ -619,3 +619,19 @@ def test_regression_channel_twists_returned_exactly_2pi():
     np.testing.assert_allclose(tw[1, 0], 1e-17, atol=0)
     _, g = K.from_bend_vector(np.array([[1.0, -1e-300], [1.0, -1e-17]]))
     assert np.all((g >= 0) & (g < 2 * math.pi))
+
+
+def test_regression_casadi_fk_row_vector_was_one_joint():
+    """Bug: n was bx.shape[0], so a 1 x n CasADi row vector of bend vectors silently built
+    a ONE-joint chain (points 3 x 2 instead of 3 x (n+1))."""
+    n = 5
+    x, y = ca.MX.sym("x", 1, n), ca.MX.sym("y", 1, n)
+    P, F = K.casadi_forward_kinematics(S, x, y)
+    assert P.shape == (3, n + 1) and len(F) == n + 1
+    b = np.linspace(0.0, MAXB, n)
+    g = np.linspace(0.0, 3.0, n)
+    bv = K.to_bend_vector(b, g)
+    got = np.array(ca.Function("f", [x, y], [P])(bv[:, 0][None, :], bv[:, 1][None, :]))
+    np.testing.assert_allclose(got.T, K.forward_kinematics(S, b, g).points, atol=1e-15)
+    with pytest.raises(ValueError, match="same length"):
+        K.casadi_forward_kinematics(S, ca.SX.sym("x", 3), ca.SX.sym("y", 4))

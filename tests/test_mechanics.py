@@ -52,28 +52,54 @@ def test_single_joint_under_a_known_couple_bends_by_m_over_k():
     assert np.allclose(z[1:12], 0.0, atol=1e-12)
 
 
-def test_tendon_steering_balances_the_joint_moment_of_eq1():
-    # free head joint of stiffness K steered by the drive: at equilibrium the tendon moment
-    # T r sin(alpha - q/2) (d l / d q of eq. 1) equals K q and T = Ks/rho (target - q - e/2)
-    # (e = 1e-4 rad, the C1 smoothing of the drive's positive part).
+def test_length_controlled_tendon_balances_the_joint_moment_of_eq1():
+    # free head joint of stiffness K, tendon drawn in by the eq. (1) length change of a
+    # 10 deg bend: at equilibrium the tendon moment T r sin(alpha - q/2) (-dl/dq of eq. 1)
+    # equals K q, and T = kt (l(q) - l(0) + pull - e/2) (e = 1e-5 m, the C1 smoothing of
+    # the tendon's positive part); the stretch T/kt leaves the joint short of 10 deg.
     model = get_model(SPEC, 12, 0, MechanicsParams())
     sl = model.sl
     p = _free_params(model, 1)
-    K, Ks, target = 0.01, 1.0, 10 * DEG
+    r, a = SPEC.cap_radius, SPEC.tendon_polar
+
+    def l(q):
+        return 2 * r * (1 - math.cos(a - q / 2))
+
+    K, kt, cmd = 0.01, 5e4, 10 * DEG
     p[sl["K"]][0] = K
     p[sl["tc"]][0] = 1.0
-    p[sl["h"]][0] = 1.0
     p[sl["steer"]] = 1.0
-    p[sl["target"]] = target
-    p[sl["Ks"]] = Ks
+    p[sl["pull"]] = l(0.0) - l(cmd)
+    p[sl["kt"]] = kt
     z, res = model.solve(np.zeros(13), p)
     q, T = z[0], z[12]
-    r, a = SPEC.cap_radius, SPEC.tendon_polar
-    rho = r * math.sin(a)
     assert res < 1e-9
-    assert T == pytest.approx(Ks / rho * (target - q - 0.5e-4), rel=1e-9)
+    assert T == pytest.approx(kt * (l(q) - l(0.0) + p[sl["pull"]][0] - 0.5e-5), rel=1e-9)
     assert K * q == pytest.approx(T * r * math.sin(a - q / 2), rel=1e-6)
-    assert 0.95 * target < q < target
+    assert 0.9 * cmd < q < cmd
+
+
+def test_one_tendon_tension_loads_every_deployed_joint():
+    # a tendon anchored in the tip runs through every deployed joint: one tension T gives
+    # each joint i the moment T r sin(alpha - q_i/2) (eq. 1), balanced by K_i q_i; with
+    # equal stiffness every joint bends the same; a loose tendon (steer = 0) carries none.
+    model = get_model(SPEC, 12, 0, MechanicsParams())
+    sl = model.sl
+    p = _free_params(model, 4)
+    r, a = SPEC.cap_radius, SPEC.tendon_polar
+    p[sl["K"]][:4] = 0.05
+    p[sl["tc"]][:4] = 1.0
+    p[sl["steer"]] = 1.0
+    p[sl["pull"]] = 4e-4
+    p[sl["kt"]] = 5e4
+    z, res = model.solve(np.zeros(13), p)
+    q, T = z[:4], z[12]
+    assert res < 1e-9 and T > 0
+    assert np.allclose(q, q[0], rtol=1e-9) and q[0] > 0.5 * DEG
+    assert np.allclose(0.05 * q, T * r * np.sin(a - q / 2), rtol=1e-6)
+    p[sl["steer"]] = 0.0
+    z, res = model.solve(np.zeros(13), p)
+    assert res < 1e-9 and z[12] == 0.0 and np.allclose(z[:4], 0.0, atol=1e-12)
 
 
 def test_segment_resting_on_the_wall_carries_half_its_weight():
@@ -190,12 +216,10 @@ def test_numpy_newton_and_casadi_rootfinder_agree():
     p[sl["Q"]][:6] = rng.normal(0, 5 * DEG, 6)
     p[sl["load_m"]][:6] = rng.normal(0, 2e-4, 6)
     p[sl["load_F"]][:12] = rng.normal(0, 0.05, 12)
-    p[sl["tc"]][:6] = 0.2
-    p[sl["tc"]][5] = 1.0
-    p[sl["h"]][5] = 1.0
+    p[sl["tc"]][:6] = 1.0
     p[sl["steer"]] = 1.0
-    p[sl["target"]] = 8 * DEG
-    p[sl["Ks"]] = 1.0
+    p[sl["pull"]] = 3e-4
+    p[sl["kt"]] = 5e4
     z_np, res = model.solve(np.zeros(13), p)
     rf = ca.rootfinder("rf_test", "newton", model.residual, {"abstol": 1e-12})
     z_ca = np.asarray(rf(np.zeros(13), p)).ravel()

@@ -36,7 +36,10 @@ def problem(name):
 def optimised(name):
     key = ("r", name)
     if key not in _CACHE:
-        _CACHE[key] = O.optimize(problem(name), simulate=False)
+        prob = problem(name)
+        # the partition local search is exercised on the 2D problems (the 3D solves with
+        # obstacles cost ~10x more each)
+        _CACHE[key] = O.optimize(prob, simulate=False, local_rounds=0 if prob.dim == 3 else 1)
     return _CACHE[key]
 
 
@@ -321,3 +324,9 @@ def test_regression_rejected_first_step_returned_the_projected_start():
             check = O.verify_plan(prob, nlp.project(nlp.bends_of(rec.x), part))
             assert check["violations"] == [], (part, check["violations"])
             assert check["tip_error_m"] <= prob.goal.tolerance
+
+
+def test_partition_neighbours_are_one_move_away():
+    got = set(O.partition_neighbours((2, 2), 4))
+    assert got == {(4,), (1, 1, 2), (2, 1, 1), (1, 3), (3, 1)}
+    assert all(sum(q) == 4 and max(q) <= 3 for q in O.partition_neighbours((2, 2), 3))

@@ -286,6 +286,9 @@ def test_preview_cli(tmp_path, capsys):
     man = json.loads(cap.out)
     assert man["checkpoints"] == ["bottom", "middle", "top"] and set(man["modes"]) == {
         "fjm", "tdcr"}
+    # the mechanics model's final body of both modes is drawn over the plan
+    for label in ("FJM-assisted", "tendon-only"):
+        assert f"predicted body axis at the end, {label}" in man["legends"]["workspace"]
     assert (tmp_path / "p.png").stat().st_size > 20_000
     assert (tmp_path / "p.gif").stat().st_size > 5_000
     assert "animation: 6 frames" in cap.err and "mechanics model states" in cap.err

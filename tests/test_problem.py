@@ -566,26 +566,12 @@ def _mesh_problem(tmp_path, mesh_file):
     """A 3D problem file in tmp_path/prob with a mesh obstacle ``file = mesh_file``."""
     d = tmp_path / "prob"
     (d / "meshes").mkdir(parents=True, exist_ok=True)
-    text = f"""
-format = "{FORMAT}"
-name = "m"
-dim = 3
-bend_mode = "sharp"
-[entry]
-position_mm = [0, 0, 0]
-direction = [0, 0, 1]
-[[channel]]
-inner_diameter_mm = 20.0
-[[channel.pieces]]
-kind = "straight"
-length_mm = 100.0
-[[obstacle]]
-shape = "mesh"
-file = "{mesh_file}"
-[goal]
-at_end = true
-tolerance_mm = 2.0
-"""
+    text = (f'format = "{FORMAT}"\nname = "m"\ndim = 3\nbend_mode = "sharp"\n'
+            'entry = {position_mm = [0, 0, 0], direction = [0, 0, 1]}\n'
+            'channel = [{inner_diameter_mm = 20.0, pieces = [{kind = "straight", '
+            'length_mm = 100.0}]}]\n'
+            f'obstacle = [{{shape = "mesh", file = "{mesh_file}"}}]\n'
+            'goal = {at_end = true, tolerance_mm = 2.0}\n')
     (d / "p.toml").write_text(text)
     return d / "p.toml"
 
@@ -679,7 +665,8 @@ def test_oversized_problem_file_is_refused(tmp_path, monkeypatch):
     f = tmp_path / "big.toml"
     f.write_text("# " + "x" * 2000 + "\n")
     monkeypatch.setattr(P, "MAX_FILE_BYTES", 1000)
-    with pytest.raises(ProblemFileError, match=r"is 0.002 MB, expected a problem file of at most 0.001 MB"):
+    with pytest.raises(ProblemFileError,
+                       match=r"is 0.002 MB, expected a problem file of at most 0.001 MB"):
         load_problem(f)
 
 
@@ -713,3 +700,50 @@ def test_oversized_mesh_file_is_refused(tmp_path, monkeypatch):
     monkeypatch.setattr(P, "MAX_MESH_BYTES", 1000)
     with pytest.raises(ProblemFileError, match=r"a mesh file of at most 0.001 MB\. .*decimate"):
         load_problem(f)
+
+
+@pytest.mark.parametrize("piece, field", [
+    ({"kind": "arc", "radius_mm": 12.0, "angle_deg": 30.0, "turn": "left",
+      "end_inner_diameter_mm": 26.0}, "channel[0].pieces[1].radius_mm"),
+    ({"kind": "polyline", "points_mm": [[0, 60], [40, 100]], "corner_radius_mm": 8.0},
+     "channel[0].pieces[1].corner_radius_mm"),
+])
+def test_regression_tube_folding_pieces_were_accepted(piece, field):
+    """Bugs: an arc was checked against its start radius only (radius 12 mm, tube widening
+    from 20 to 26 mm: folded at the end), and polyline fillets were not checked at all (an
+    8 mm fillet in a 20 mm tube)."""
+    d = _base2d()
+    d["channel"][0]["pieces"].append(piece)
+    with pytest.raises(ProblemFileError) as ei:
+        problem_from_dict(d, file="x.toml")
+    assert ei.value.field == field and "folds the tube" in ei.value.message
+
+
+def test_helix_tighter_than_the_tube_is_rejected_pitch_counts():
+    """A helix's centreline curvature radius is (R^2 + c^2)/R, c = pitch/(2 pi): radius
+    5 mm with no pitch folds a 20 mm tube (5 < 10), radius 5 mm with pitch 60 mm does not
+    (c = 9.549 mm: (25 + 91.19)/5 = 23.24 mm >= 10)."""
+    def helix(pitch):
+        d = _base2d(dim=3)
+        d["entry"] = {"position_mm": [0, 0, 0], "direction": [0, 0, 1]}
+        d["channel"][0]["pieces"].append({"kind": "helix", "radius_mm": 5.0, "pitch_mm": pitch,
+                                          "angle_deg": 90.0, "direction_deg": 0.0})
+        return problem_from_dict(d, file="x.toml")
+
+    with pytest.raises(ProblemFileError, match=r"curves with radius 5 mm\). A tighter"):
+        helix(0.0)
+    assert helix(60.0).channels[0].pieces[1].kind == "helix"
+
+
+def test_mesh_scale_that_blows_the_mesh_up_is_named(tmp_path):
+    """scale = 1e10 (metres vs mm confusion, times a typo) made a mesh 4e11 mm across; with
+    1e300 the message blamed 'degenerate triangles'.  Now 'scale' itself is named."""
+    f = _mesh_problem(tmp_path, "meshes/box.stl")
+    _box_stl(f.parent / "meshes" / "box.stl", lo=(-3.0, -3.0, 40.0), hi=(3.0, 3.0, 50.0))
+    for scale in ("1e10", "1e300"):
+        f.write_text(f.read_text().replace('file = "meshes/box.stl"',
+                                           f'file = "meshes/box.stl", scale = {scale}'))
+        with pytest.raises(ProblemFileError) as ei:
+            load_problem(f)
+        assert ei.value.field == "obstacle[0].scale" and "within +-10000 mm" in ei.value.message
+        f.write_text(f.read_text().replace(f", scale = {scale}", ""))

@@ -104,6 +104,24 @@ def compare_cells(qs: dict, tw: dict) -> list[dict]:
     return out
 
 
+def checkpoint_peaks(cells: list[dict]) -> list[dict]:
+    """Per (channel, case, checkpoint) the peak over phases of both models, as cells
+    (phase "max"): insensitive to which side of a phase boundary a state falls."""
+    groups: dict = {}
+    for c in cells:
+        key = (c.get("channel"), c.get("case"), c["checkpoint"])
+        g = groups.setdefault(key, [None, None])
+        for k, v in enumerate((c["qs"], c["twin"])):
+            if v is not None:
+                g[k] = v if g[k] is None else max(g[k], v)
+    out = []
+    for (ch, case, cp), (a, b) in groups.items():
+        row = compare_cells({cp: {"max": a}}, {cp: {"max": b}})[0]
+        row.update(channel=ch, case=case)
+        out.append(row)
+    return out
+
+
 def agreement(cells: list[dict]) -> dict:
     """Counts over cells from :func:`compare_cells`: both, agree, share, qs_only,
     twin_only, none."""
@@ -167,12 +185,13 @@ def run(args, progress) -> str:
         summary.append((vname, ag, trend_lines))
         if vname == "calibrated":
             timings, statuses = extra
-    lines += ["## Summary", "", "| parameters | cells both touch | within x2 | share | "
-              "only qs | only twin |", "|---|---|---|---|---|---|"]
+    lines += ["## Summary", "", "| parameters | compared | both touch | within x2 | share | "
+              "only qs | only twin |", "|---|---|---|---|---|---|---|"]
     for vname, ag, _t in summary:
-        share = f"{100 * ag['share']:.0f} %" if ag["both"] else "n/a"
-        lines.append(f"| {vname} | {ag['both']} | {ag['agree']} | {share} | {ag['qs_only']} "
-                     f"| {ag['twin_only']} |")
+        for label, a in (("cells", ag), ("checkpoint peaks", ag["per_checkpoint"])):
+            share = f"{100 * a['share']:.0f} %" if a["both"] else "n/a"
+            lines.append(f"| {vname} | {label} | {a['both']} | {a['agree']} | {share} | "
+                         f"{a['qs_only']} | {a['twin_only']} |")
     lines.append("")
     for vname, _ag, tl in summary:
         lines += [f"Trends ({vname}):", ""] + tl + [""]
@@ -187,6 +206,7 @@ def _compare(names, strategies, pdir, vname, vparams, twin, mechanics, load_prob
     peaks = {}
     timings = {"qs": [], "twin": [], "ratio": []}
     statuses = []
+    shape_diff = []
     for name in names:
         problem = load_problem(pdir / f"{name}.toml")
         cols = []                       # (label, qs table, twin table)
@@ -198,6 +218,11 @@ def _compare(names, strategies, pdir, vname, vparams, twin, mechanics, load_prob
             statuses.append((name, label, pr.status, tw.status))
             qs_mn, tw_mn = pr.forces_mn(), tw.forces_mn()
             cols.append((label, qs_mn, tw_mn))
+            qb = np.degrees(np.asarray(pr.steps[-1].q, float))
+            tb = np.asarray(tw.diagnostics.get("final_bends_deg", []), float)
+            n = min(len(qb), len(tb))
+            shape_diff.append((name, label, float(np.max(np.abs(qb[:n] - tb[:n])))
+                               if n else float("nan")))
             cells = compare_cells(qs_mn, tw_mn)
             for c in cells:
                 c.update(channel=name, case=label)
@@ -267,6 +292,14 @@ def _compare(names, strategies, pdir, vname, vparams, twin, mechanics, load_prob
         if a != "ok" or b != "ok":
             lines.append(f"* status {n} {lab}: quasi-static {a}, twin {b}")
     lines.append("")
+    lines += ["Final body shape: largest joint-bend difference between the models (deg): "
+              + ", ".join(f"{n} {lab} {d:.2f}" for n, lab, d in shape_diff) + ".", ""]
+    agp = agreement(checkpoint_peaks(all_cells))
+    lines += [f"Per checkpoint (peak over the phases, {vname}): both touch in {agp['both']} "
+              f"rows, {agp['agree']} within a factor 2"
+              + (f" ({100 * agp['share']:.0f} %)" if agp["both"] else "")
+              + f"; only qs {agp['qs_only']}, only twin {agp['twin_only']}.", ""]
+    ag["per_checkpoint"] = agp
     return lines, ag, trend_lines, (timings, statuses)
 
 

@@ -15,6 +15,8 @@ import json
 import sys
 from pathlib import Path
 
+import numpy as np
+
 from ..errors import BadInputError, JSnakeError, PlanFileError
 
 OTHER_MODE = {"fjm": "tdcr", "tdcr": "fjm"}
@@ -67,7 +69,8 @@ def load_plan(path) -> dict:
 
 def resolve_problem(plan: dict, plan_path, problem_path=None):
     """The Problem a plan was made for: ``problem_path`` if given, else the plan's
-    ``problem.file`` (relative to the working directory, then to the plan's folder).
+    ``problem.file`` (as written, relative to the plan's folder, then its file name in
+    the plan's folder or in ``./problems``).
 
     Returns (Problem, notes); a note warns when the problem file's sha256 differs
     from the one recorded in the plan.  Raises BadInputError if no file is found.
@@ -83,7 +86,8 @@ def resolve_problem(plan: dict, plan_path, problem_path=None):
                 f"plan '{plan_path}' does not name its problem file (field 'problem.file'); "
                 "pass it with --problem FILE.")
         here = Path(plan_path).parent
-        cands = [Path(name), here / name, here / Path(name).name]
+        cands = [Path(name), here / name, here / Path(name).name,
+                 Path("problems") / Path(name).name]   # a plan made in another checkout
         found = next((c for c in cands if c.is_file()), None)
         if found is None:
             raise BadInputError(
@@ -146,11 +150,13 @@ def simulate_mode(plan: dict, problem, mode: str, strategy: str | None = None) -
     return data
 
 
-def comparison_predictions(plan: dict, problem) -> tuple[dict, list[str]]:
+def comparison_predictions(plan: dict, problem, keep: dict | None = None
+                           ) -> tuple[dict, list[str]]:
     """Predictions for the modes the plan does not carry, by simulation.
 
     Returns (mode -> prediction JSON, notes).  A failing simulation becomes a
     note (the preview then says the comparison is missing), never an exception.
+    ``keep``: if given, receives mode -> the simulated Prediction (states included).
     """
     from ..preview import plan_predictions
     have = plan_predictions(plan)
@@ -160,7 +166,10 @@ def comparison_predictions(plan: dict, problem) -> tuple[dict, list[str]]:
         if mode in have:
             continue
         try:
-            out[mode] = simulate_mode(plan, problem, mode, strategy if mode == "fjm" else None)
+            pred = simulate_prediction(plan, problem, mode, strategy if mode == "fjm" else None)
+            out[mode] = {**pred.to_json(), "mode": mode}
+            if keep is not None:
+                keep[mode] = pred
         except (ImportError, NotImplementedError) as exc:
             notes.append(f"no {mode} prediction: the mechanics model is not available ({exc})")
         except JSnakeError as exc:
@@ -173,11 +182,12 @@ def comparison_predictions(plan: dict, problem) -> tuple[dict, list[str]]:
 
 
 def make_preview(plan_path, output, *, animate=None, problem_path=None, compare=True,
-                 dpi=110, plan=None, problem=None, frames=36):
+                 dpi=110, plan=None, problem=None, frames=36, sims=None):
     """Write the preview (and the animation) of a plan; returns (manifest, notes).
 
     compare: True to simulate the modes the plan does not carry, False for none, or a
-    dict mode -> prediction JSON computed by the caller.
+    dict mode -> prediction JSON computed by the caller (then ``sims`` may hold the
+    matching mode -> Prediction objects, whose final bodies are drawn).
     """
     from ..preview import animate_plan, save_preview
     plan = plan if plan is not None else load_plan(plan_path)
@@ -185,24 +195,32 @@ def make_preview(plan_path, output, *, animate=None, problem_path=None, compare=
     if problem is None:
         problem, n = resolve_problem(plan, plan_path, problem_path)
         notes += n
-    extra = {}
+    extra: dict = {}
+    sims = dict(sims or {})          # mode -> Prediction (with the per-state bodies)
     if isinstance(compare, dict):  # predictions computed by the caller
         extra = compare
     elif compare:
-        extra, n = comparison_predictions(plan, problem)
+        extra, n = comparison_predictions(plan, problem, keep=sims)
         notes += n
-    manifest = save_preview(plan, problem, output, compare=extra, dpi=dpi,
+    if compare is not False and problem.dim == 2:
+        # the plan's own mode, simulated for its bodies (final shape, animation)
+        from ..preview import plan_predictions
+        for mode, p in plan_predictions(plan).items():
+            if mode not in sims:
+                try:
+                    sims[mode] = simulate_prediction(plan, problem, mode, p.get("strategy"))
+                except (ImportError, NotImplementedError, JSnakeError, ValueError) as exc:
+                    notes.append(f"no predicted {mode} body: simulation failed ({exc})")
+    bodies = {m: np.asarray(p.steps[-1].points) for m, p in sims.items() if p.steps}
+    manifest = save_preview(plan, problem, output, compare=extra, dpi=dpi, bodies=bodies,
                             missing="; ".join(notes) if notes else None)
     if animate:
-        states = None
-        if compare is not False:  # the mechanics model's bodies (the real swept area)
-            from ..preview import plan_predictions
-            main = next(iter(plan_predictions(plan).values()), {})
-            try:
-                states = simulate_prediction(plan, problem, main.get("mode", "fjm"),
-                                             main.get("strategy")).steps
-            except (ImportError, NotImplementedError, JSnakeError, ValueError) as exc:
-                notes.append(f"animation shows the ideal bodies: simulation failed ({exc})")
+        from ..preview import plan_predictions
+        main = next(iter(plan_predictions(plan).values()), {})
+        pred = sims.get(main.get("mode", "fjm"))
+        states = pred.steps if pred is not None else None
+        if states is None and compare is not False:
+            notes.append("the animation shows the ideal bodies (no mechanics states)")
         amani = animate_plan(plan, problem, animate, states=states, max_frames=frames)
         notes.append(f"animation: {amani.frames} frames, {amani.notes[0]} ({amani.notes[1]})"
                      f" -> {animate}")

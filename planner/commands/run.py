@@ -357,13 +357,14 @@ def run_problem(path: Path, out_root: Path, args, prog: _Progress, head: str) ->
 
         t = time.perf_counter()
         preds = plan_predictions(plan)
-        extra, _notes = comparison_predictions(plan, problem)
+        sims: dict = {}
+        extra, _notes = comparison_predictions(plan, problem, keep=sims)
         allp = {**extra, **preds}
         oc.peak_fjm_mN = _peak((allp.get("fjm") or {}).get("forces_mN"))
         oc.peak_tdcr_mN = _peak((allp.get("tdcr") or {}).get("forces_mN"))
         gif = out / "preview.gif" if args.animate else None
         make_preview(out / "plan.json", out / "preview.png", animate=gif, compare=extra,
-                     plan=plan, problem=problem)
+                     plan=plan, problem=problem, sims=sims)
         oc.files["preview"] = str(out / "preview.png")
         if gif:
             oc.files["animation"] = str(gif)

@@ -18,9 +18,12 @@ Energy (all terms SI; sources in docs/mechanics.md):
   every FJM spanning joint i (combined stiffness and stiffness-weighted rest);
 * tendon: the joint moments ``T c_i dl_sigma/dq_i``, ``l_sigma(q) = 2r (1 - cos(alpha -
   sigma q/2))`` the in-plane tendon passage length of eq. (1) (sigma = +1 left tendon,
-  -1 right), with the tension of a position-controlled compliant drive,
-  ``T = Ks / rho_t * sp(sigma (target - h . q))`` when steering (>= 0: a tendon cannot
-  push), ``T = 0`` otherwise (slack);
+  -1 right); the tendon is anchored in the tip segment and runs through every deployed
+  joint, so one tension loads all of them.  It is length-controlled by its motor (Sec.
+  IV: lengths from eq. 1): ``T = kt * sp(sum_i c_i (l_sigma(q_i) - l_sigma(0)) + pull)``
+  when the tendon is held (``steer`` = 1; >= 0: a tendon cannot push), ``T = 0`` when it
+  is loose; ``pull`` (m) is how far the motor has drawn it in, ``kt`` (N/m) the axial
+  stiffness of tendon and drive;
 * walls: ``1/2 k_c w sp(g)^2`` per body sample and wall side, ``g`` the penetration of
   the 15 mm body into the tube of the assigned centreline piece (lateral offset, fixed
   piece per solve), ``sp`` a C1 positive part (exactly zero out of contact); checkpoint
@@ -74,8 +77,8 @@ class Layout:
 
     def sizes(self):
         n, ns = self.n, self.n_samples
-        return [("K", n), ("Q", n), ("tc", n), ("sigma", 1), ("steer", 1), ("h", n),
-                ("target", 1), ("Ks", 1), ("base", 3), ("s_first", 1), ("seg_on", n),
+        return [("K", n), ("Q", n), ("tc", n), ("sigma", 1), ("steer", 1),
+                ("pull", 1), ("kt", 1), ("base", 3), ("s_first", 1), ("seg_on", n),
                 ("samp_a", 2 * ns), ("samp_n", 2 * ns), ("samp_R", ns), ("samp_w", ns),
                 ("samp_F", 2 * ns),
                 ("ring_t", n), ("ring_c", 2 * n), ("ring_n", 2 * n), ("ring_R", n),
@@ -173,11 +176,11 @@ class ChainModel:
         # tendon (eq. 1, in-plane passage length of the left/right tendon)
         sig = P["sigma"]
         ltend = 2 * r * (1 - ca.cos(alpha - sig * q / 2))
-        # tendon: position-controlled through a compliant drive (rotational stiffness Ks
-        # at the steered joints), tension >= 0 (a tendon cannot push)
-        rho = r * ca.sin(alpha)
-        err = sig * (P["target"] - ca.dot(P["h"], q))
-        cons = T - P["steer"] * P["Ks"] / rho * smooth_pos(err, 1e-4)
+        # tendon: length-controlled (drawn in by ``pull``), elastic (kt N/m), tension >= 0
+        # (a tendon cannot push); stretch = passage length beyond the available length
+        l0 = 2 * r * (1 - ca.cos(alpha))
+        stretch = ca.sum1(P["tc"] * (ltend - l0)) + P["pull"]
+        cons = T - P["steer"] * P["kt"] * smooth_pos(stretch, 1e-5)
         self._tendon_work = T * ca.sum1(P["tc"] * ltend)
         # walls (tube samples)
         samp_f, samp_fv = [], []

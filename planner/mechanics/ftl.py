@@ -98,6 +98,22 @@ def fjm_friction(spec, params, bend, azimuth_rel):
             + params.fjm_offset_friction * excess)
 
 
+def fjm_friction_mean(spec, params, bend):
+    """Sliding friction (N) of one FJM through one joint passage of bend ``bend`` (rad,
+    >= 0, any shape), the same for every FJM: :func:`fjm_friction` averaged over the
+    channel azimuths of ``spec`` (bend direction 0).
+
+    Assumption (docs/mechanics.md): the friction of a 4 mm FJM forced through a kinked
+    4.5 mm channel is set by the kink (the joint bend, equal for all four channels); the
+    eq. (1) passage growth beyond 10 deg measures how the paper's "offset" grows with
+    the bend, averaged over the channels.  A side-dependent friction (the outer channels'
+    passages grow 3.6x more than the inner ones) makes the extension order matter far
+    more than Table II shows ("the forwarding order of FJMs has only a minor impact",
+    Sec. V-B)."""
+    azs = spec.fjm_azimuths
+    return sum(fjm_friction(spec, params, bend, az) for az in azs) / len(azs)
+
+
 class FtlSimulator:
     """Runs one FTL execution of a planar chain along signed path bends (see module doc)."""
 
@@ -135,8 +151,7 @@ class FtlSimulator:
                 f.jammed = False
                 self.riding.add(f.index)
         self.steer_on = False
-        self.steer_target = 0.0
-        self.steer_k = 1
+        self.tendon_pull = 0.0
         self.tendon_sigma = 1.0
         self.cycle_index = -1
         self.loads = None
@@ -190,19 +205,14 @@ class FtlSimulator:
         on[:mj] = 1.0
         P[sl["seg_on"]] = on
         P[sl["s_first"]] = frac * self.L
-        # tendon
+        # tendon (anchored in the tip segment: one tension through every deployed joint)
         tc = np.zeros(n)
-        h = np.zeros(n)
-        if mj:
-            tc[:mj] = self.params.tendon_coupling
-            k = min(self.steer_k, mj)
-            tc[mj - k: mj] = 1.0
-            h[mj - k: mj] = 1.0 / k
-        P[sl["tc"]], P[sl["h"]] = tc, h
+        tc[:mj] = self.params.tendon_coupling
+        P[sl["tc"]] = tc
         P[sl["sigma"]] = self.tendon_sigma
         P[sl["steer"]] = 1.0 if (self.steer_on and mj) else 0.0
-        P[sl["target"]] = self.steer_target
-        P[sl["Ks"]] = self.params.k_steer
+        P[sl["pull"]] = self.tendon_pull
+        P[sl["kt"]] = self.params.k_tendon
         # dead loads
         if self.loads is not None:
             F, mom = self.loads
@@ -210,10 +220,13 @@ class FtlSimulator:
             P[sl["load_m"]] = mom
         return P, mj, u
 
-    def _assign(self, P, z, mj):
-        """Assign body samples to tube pieces and set wall weights (fixed during a solve)."""
+    def _assign(self, P, z, mj, ev=None):
+        """Assign body samples to tube pieces and set wall weights (fixed during a solve).
+        ``ev``: a report of the model at ``z`` (its geometry does not depend on the wall
+        parameters), to save an evaluation."""
         sl, env = self.sl, self.env
-        ev = self.model.evaluate(z, P)
+        if ev is None:
+            ev = self.model.evaluate(z, P)
         pm, phi = ev["pm"], ev["phi"].ravel()
         S = len(SAMPLE_T)
         tdir = np.stack([np.cos(phi), np.sin(phi)], 1)
@@ -307,7 +320,7 @@ class FtlSimulator:
                 break
             P2 = P.copy()
             ring_of, last_s, last_X = self._ring_of, self._last_s, self._last_X
-            idx, _s = self._assign(P2, z, mj)
+            idx, _s = self._assign(P2, z, mj, ev)
             moved = np.abs(self.env.s[idx] - self.env.s[idx_prev])
             if np.all(moved < 1.5e-3) and np.array_equal(ring_of, self._ring_of):
                 # the solve's assignment stands
@@ -407,11 +420,15 @@ class FtlSimulator:
         bend = np.abs(q)
         gam = np.where(q >= 0, 0.0, math.pi)
         rho = self.spec.fjm_radial
+        # one friction per joint passage for every FJM: the mean over the four channels
+        # (side-independent, docs/mechanics.md "Friction of the FJMs")
+        fric = fjm_friction_mean(self.spec, self.params, bend)
+        del gam
         for fi in sliders:
             f = self.fjms[fi - 1]
             depth = self.ell if fi in self.riding else f.depth
             span = np.minimum(np.maximum(depth - u, 0.0), 1.0)
-            mag = span * fjm_friction(self.spec, self.params, bend, f.azimuth - gam)
+            mag = span * fric
             y = rho * math.cos(f.azimuth)
             F[:mj] += direction * mag[:, None] * tdir
             mom[:mj] += -y * direction * mag
@@ -519,13 +536,46 @@ class FtlSimulator:
             F[i * S:(i + 1) * S] = -mu * f[:, None] * t[None, :]
         return F.ravel()
 
+    def tendon_passage(self, q, sigma):
+        """In-plane passage length (m) of the left (sigma = +1) or right (-1) tendon at
+        joint bends q (rad), eq. (1) with psi = alpha and twist 0 / pi."""
+        r, a = self.spec.cap_radius, self.spec.tendon_polar
+        return 2 * r * (1 - np.cos(a - sigma * np.asarray(q, float) / 2))
+
     def _steer(self, target, k):
+        """Steer the k head joints towards ``(1 - steer_error) * target`` (signed rad).
+
+        The motor draws the tendon of the bend side in by the eq. (1) length change that
+        bends the head joints from their current angles to the commanded one, starting
+        from the tendon just taut at the current shape (Sec. IV: tendon lengths from
+        eq. 1; the tendon is loose before a steer in FJM mode).  The achieved bend follows
+        from the equilibrium: in FJM mode the jammed rails keep the rest of the body, in
+        tendon-only mode the whole soft body shares the pull."""
         e = self.params.steer_error
-        self.steer_k = k
-        self.steer_target = (1.0 - e) * target
-        self.tendon_sigma = 1.0 if target >= 0 else -1.0
-        # a straight head needs no tendon: both slack (keeps mirrored channels symmetric)
-        self.steer_on = abs(target) > 1e-12
+        mj, _frac, _u = self._joint_world()
+        if abs(target) <= 1e-12:
+            if self.mode == "fjm" or not self.steer_on:
+                # a straight head needs no tendon: both slack
+                self.steer_on = False
+                self.solve_state("steer", self.params.steer_time)
+                return
+            sigma = self.tendon_sigma       # tendon-only: keep holding the body's shape
+        else:
+            sigma = 1.0 if target >= 0 else -1.0
+        cmd = (1.0 - e) * target
+        z = self._warm(mj)
+        q = z[:mj]
+        kk = min(k, mj)
+        qa = q.copy()
+        if kk:
+            qa[mj - kk:] = cmd
+        l0 = self.tendon_passage(0.0, sigma)
+        c = self.params.tendon_coupling
+        self.tendon_pull = -float(np.sum(c * (self.tendon_passage(qa, sigma) - l0)))
+        if sigma != self.tendon_sigma:
+            self.T = 0.0
+        self.tendon_sigma = sigma
+        self.steer_on = True
         self.solve_state("steer", self.params.steer_time)
 
     def _jam(self, f, ci):

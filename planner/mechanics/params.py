@@ -18,7 +18,7 @@ PARAMS_FORMAT = "jsnake-mechanics-params/1"
 
 #: Parameters ``jsnake calibrate`` fits (the uncertain ones, docs/mechanics.md).
 FITTED = ("k_body", "k_jammed", "fjm_friction_per_rad", "fjm_offset_friction",
-          "steer_error", "tendon_coupling", "paper_rig_clearance")
+          "steer_error", "paper_rig_clearance", "k_tendon")
 
 
 @dataclass(frozen=True)
@@ -39,15 +39,17 @@ class MechanicsParams:
     offset_smoothing : m, smoothing width of the max(0, .) in the offset term.
     steer_error : fraction by which the tendon steering under-bends the head joints
         (achieved = (1 - e) * commanded).  Fitted.
-    tendon_coupling : fraction of the tendon moment that acts on the non-head joints the
-        tendon passes (1 = ideal tendon through every joint, 0 = head only).  Fitted.
+    tendon_coupling : fraction of the tendon tension that acts at the joints it passes
+        (1 = a tendon anchored in the tip segment, one tension through every deployed
+        joint; fixed, not fitted: the tension of a frictionless tendon is uniform).
     paper_rig_clearance : m, radial width the pathway of the paper's test rig has beyond
         its 20 mm checkpoint rings (problems with a ``[paper]`` table only; 0 = a 20 mm tube
         with flush rings).  The paper gives no drawing: fitted.
     mu_wall : Coulomb friction coefficient body-wall while the body advances (printed
         plastic on plastic ~0.3, assumed; lagged dead loads).
-    k_steer : N m/rad, stiffness of the position-controlled tendon drive at the steered
-        joints (tendon + motor compliance; assumed, >> k_jammed).
+    k_tendon : N/m, axial stiffness of a length-controlled tendon and its drive (tendon,
+        pulley, motor; not given in the paper: fitted, start 5e4 N/m = a 0.5 mm steel or
+        braided tendon of ~0.3 m).
     k_contact : N/m, penalty stiffness of wall/ring contact.
     contact_smoothing : m, smoothing length of the penalty's positive part.
     segment_mass : kg per segment (used only if the problem enables gravity).
@@ -68,10 +70,10 @@ class MechanicsParams:
     fjm_offset_friction: float = 2400.0
     offset_smoothing: float = 2e-5
     steer_error: float = 0.006
-    tendon_coupling: float = 0.003
+    tendon_coupling: float = 1.0
     paper_rig_clearance: float = 0.001
     mu_wall: float = 0.3
-    k_steer: float = 1.0
+    k_tendon: float = 5.0e4
     k_contact: float = 4000.0
     contact_smoothing: float = 5e-5
     segment_mass: float = 0.0025

@@ -163,18 +163,24 @@ def casadi_force_terms(problem, signed_bends, mode: str = "fjm",
                 mom.append(0)
         loadF = ca.vec(ca.horzcat(ca.vertcat(*Fx), ca.vertcat(*Fy)).T)
         tc = ca.DM(np.where(on > 0, params.tendon_coupling, 0.0))
-        h = np.zeros(N)
-        h[m - 1] = 1.0
         steer = 1.0 if mode == "tdcr" else 0.0
-        target = (1 - e) * b[m - 1] if mode == "tdcr" else 0.0
         sig = ca.if_else(b[m - 1] >= 0, 1, -1) if mode == "tdcr" else 1.0
+        if mode == "tdcr":
+            # the length-controlled tendon drawn in by the eq. (1) change that bends the
+            # head joint from straight to its (steer-error-scaled) planned bend
+            r_c, a_t = spec.cap_radius, spec.tendon_polar
+            l0 = 2 * r_c * (1 - math.cos(a_t))
+            lh = 2 * r_c * (1 - ca.cos(a_t - sig * (1 - e) * b[m - 1] / 2))
+            pull = -params.tendon_coupling * (lh - l0)
+        else:
+            pull = 0.0
         na = S * N * 6
         samp = Pa[off: off + na]
         ring = Pa[off + na: off + per_stage]
         off += per_stage
         parts = {
-            "K": K, "Q": Q, "tc": tc, "sigma": sig, "steer": steer, "h": ca.DM(h),
-            "target": target, "Ks": params.k_steer, "base": ca.DM(base[sl["base"]]),
+            "K": K, "Q": Q, "tc": tc, "sigma": sig, "steer": steer,
+            "pull": pull, "kt": params.k_tendon, "base": ca.DM(base[sl["base"]]),
             "s_first": 0.0, "seg_on": onDM,
             "samp_a": samp[0: 2 * S * N], "samp_n": samp[2 * S * N: 4 * S * N],
             "samp_R": samp[4 * S * N: 5 * S * N], "samp_w": samp[5 * S * N: 6 * S * N],

@@ -34,7 +34,7 @@ BOUNDS = {
     "fjm_friction_per_rad": (1e-3, 20.0),
     "fjm_offset_friction": (1.0, 2e4),
     "steer_error": (1e-3, 0.2),
-    "paper_rig_clearance": (1e-4, 0.006),
+    "paper_rig_clearance": (1e-4, 0.015),
     "k_tendon": (5e3, 1e6),
 }
 

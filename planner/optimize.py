@@ -1240,7 +1240,7 @@ def optimize(problem, search_result=None, mode: str = "fjm", solver: str = "ipop
              weights: Weights | None = None, force_model: ForceModel | None = None,
              solver_options: dict | None = None, warm_bends=None, simulate: bool = True,
              raise_on_failure: bool = True, progress=None, nlp: ChainNLP | None = None,
-             refine_top: int = 2, local_rounds: int = 1) -> OptimizeResult:
+             refine_top: int = 2, local_rounds: int | None = None) -> OptimizeResult:
     """Optimise bends, cycle partition and FJM order of a plan (module docstring).
 
     Parameters
@@ -1257,6 +1257,9 @@ def optimize(problem, search_result=None, mode: str = "fjm", solver: str = "ipop
         of partitions.
     max_cycle_segments : most slots one cycle may advance (the freed head is
         cantilevered on a released FJM; default 4, the paper's Fig. 3 D).
+    refine_top : how many screened partitions get the full trust-region refinement.
+    local_rounds : rounds of the partition local search after the DP (default 1 in
+        2D, 0 in 3D).
     weights, force_model, solver_options : see :class:`Weights`, :class:`ForceModel`.
     simulate : run the mechanics simulation of the chosen plan (``predicted``).
     raise_on_failure : raise SolveFailedError (default) or return status "failed".
@@ -1330,6 +1333,8 @@ def optimize(problem, search_result=None, mode: str = "fjm", solver: str = "ipop
                 f"{rec.force_peak_mN:.1f} mN, {rec.solve_time_s * 1e3:.0f} ms")
     screened.sort(key=lambda r: r.total)
     best: SolveRecord | None = screened[0] if screened else None
+    if local_rounds is None:      # 3D solves cost ~10x more and use the stand-in model
+        local_rounds = 1 if problem.dim == 2 else 0
     if best is not None and local_rounds > 0 and partitions == "dp":
         seen = {r.partition: r for r in records}
         best, n_ls = local_partition_search(nlp, best, seen, first, kmax, fpar0,

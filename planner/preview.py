@@ -912,15 +912,18 @@ def build_preview(plan: Mapping, problem, *, compare: Mapping[str, Mapping] | No
         left = float(np.clip(1.3 / max(aspect, 1e-3), 0.33, 1.6))
         gs = fig.add_gridspec(3, 2, width_ratios=[left, 1.0], height_ratios=[1.0, 1.1, 1.05])
         ws_axes = [fig.add_subplot(gs[:, 0])]
-    else:
-        fig = _new_figure(16.0, 10.0)
-        gs = fig.add_gridspec(3, 3, width_ratios=[1.0, 1.0, 1.15],
-                              height_ratios=[1.0, 1.1, 0.8])
-        ws_axes = [fig.add_subplot(gs[:2, 0]), fig.add_subplot(gs[:2, 1])]
-    if not wide:
+    else:  # 3D: two projections side by side, the text panel under them
+        ws_h = float(np.clip(4.6 * max(extents), 3.6, 7.0))
+        fig = _new_figure(16.0, ws_h + 3.9)
+        gs = fig.add_gridspec(2, 3, width_ratios=[1.0, 1.0, 1.15], height_ratios=[ws_h, 3.3])
+        ws_axes = [fig.add_subplot(gs[0, 0]), fig.add_subplot(gs[0, 1])]
+        ax_b = fig.add_subplot(gs[0, 2])
+        ax_f = fig.add_subplot(gs[1, 2])
+        ax_t = fig.add_subplot(gs[1, :2])
+    if not wide and dim == 2:
         ax_b = fig.add_subplot(gs[0, -1])
         ax_f = fig.add_subplot(gs[1, -1])
-        ax_t = fig.add_subplot(gs[2, -1] if dim == 2 else gs[2, :])
+        ax_t = fig.add_subplot(gs[2, -1])
     axes_titles = {}
     notes: list[str] = []
     cps_drawn: list[list[str]] = []

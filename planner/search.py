@@ -55,6 +55,10 @@ accepted only if the exact clearance does not go below the margin.  Finally
 that fails the check is never returned as exact.  After ``RESTART_PROPAGATIONS``
 propagations without a verified path the tree is restarted (budget doubling); the budget
 counts propagations, not seconds, so a seed reproduces the run on a loaded machine.
+Attempts alternate between the route-guided and the unguided (control = bend) stepper:
+a guide that pulls the body back to the route cannot take it round an obstacle lying on
+the route (a chamber with a post on the straight line to the goal, EST, 4 seeds: guided
+only 0/4 within 10 s, unguided 4/4 in 0.04-0.13 s, alternating 4/4 in 0.19-0.32 s).
 
 Measurements that chose this (2-core shared VM, load 2-6, so +-50 %; medians over the
 seeds; full numbers per planner in ``bench/search.md``, from ``jsnake bench search``):
@@ -142,7 +146,7 @@ COARSE_MIN = 0.006
 #: control u in [-1, 1] -> deviation DEVIATION * lim * u^3 from the pursuit bend
 DEVIATION = 2.0
 #: a fresh tree (restart) after this many propagations without a verified path; doubles
-RESTART_PROPAGATIONS_2D = 3000
+RESTART_PROPAGATIONS_2D = 1000
 RESTART_PROPAGATIONS_3D = 3000
 #: a control is applied for 1..MAX_CONTROL_STEPS consecutive joints
 MAX_CONTROL_STEPS = 8
@@ -924,7 +928,14 @@ def _ompl_search(problem, planner: str, seed: int, time_limit: float, refine: bo
     cspace.setBounds(cb)
     si = oc.SpaceInformation(space, cspace)
     counters = {"propagations": 0, "rejected": 0}
-    step = _make_stepper(problem, field_, need, guide, counters)
+    # attempts alternate between the route-guided and the unguided stepper (a guide that
+    # pulls back to the route cannot go round an obstacle lying on it)
+    steppers = {True: _make_stepper(problem, field_, need, True, counters),
+                False: _make_stepper(problem, field_, need, False, counters)}
+    mode = {"guide": bool(guide)}
+
+    def step(*a):
+        return steppers[mode["guide"]](*a)
 
     if two_d:
         def propagate(start, u, duration, res):
@@ -1049,9 +1060,14 @@ def _ompl_search(problem, planner: str, seed: int, time_limit: float, refine: bo
             break
         if counters["propagations"] >= attempt_end:      # restart with a fresh tree
             del pl
-            pl = new_planner()
             restarts += 1
-            attempt_budget *= 2
+            if guide:                  # guided, unguided, guided (x2 budget), unguided, ...
+                mode["guide"] = restarts % 2 == 0
+                if restarts % 2 == 0:
+                    attempt_budget *= 2
+            else:
+                attempt_budget *= 2
+            pl = new_planner()
             attempt_end = counters["propagations"] + attempt_budget
         t0 = time.perf_counter()
         pl.solve(ptc)
@@ -1064,7 +1080,7 @@ def _ompl_search(problem, planner: str, seed: int, time_limit: float, refine: bo
         del path
         pdef.clearSolutionPaths()
         candidates += 1
-        x0 = _replay(problem, step, controls)
+        x0 = _replay(problem, steppers[mode["guide"]], controls)
         x = x0
         if refine:
             t1 = time.perf_counter()
@@ -1082,6 +1098,7 @@ def _ompl_search(problem, planner: str, seed: int, time_limit: float, refine: bo
         "rejected_segments": counters["rejected"],
         "candidates": candidates,
         "restarts": restarts,
+        "guided": mode["guide"],
         "field_nodes": field_.evaluated,
         "exact_segment_checks": counters.get("exact_checks", 0),
         "ompl_time_s": t_ompl,
@@ -1166,9 +1183,10 @@ def find_path(problem, planner: str = DEFAULT_PLANNER, seed: int = 0,
         makes ``seed`` reproducible in any process.
     check : run :func:`diagnose` first and raise
         :class:`~planner.errors.InfeasibleProblemError` with its reasons.
-    guide : controls are deviations from a pure-pursuit bend along the route (default);
-        False makes the control the bend itself (the unguided formulation, for the
-        comparison in the module docstring).
+    guide : True (default): attempts alternate between the route-guided stepper (controls
+        are deviations from a pure-pursuit bend along the route; first) and the unguided
+        one; False: unguided only (the control is the bend itself; for the comparisons in
+        the module docstring).
 
     Returns
     -------

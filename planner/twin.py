@@ -42,11 +42,13 @@ The model (all SI: m, rad, N, s; see ``docs/twin.md`` for the rationale)
   jammed under-bent keeps the error.  Released FJMs and the body add springs
   of their (low) stiffness towards straight.  Stiffness and friction are the
   quasi-static model's calibrated parameters (:func:`params_from_mechanics`).
-* **Tendons.**  The quasi-static model's steering law (a position-controlled,
-  compliant tendon drive: tension ``T = k_steer / rho_t * sp(target - mean head
-  bend)``, tendon_coupling * T on the non-head joints), applied as generalised
-  torques with the exact eq. (1) moment arm ``r sin(alpha - q/2)`` on both hinges of
-  each rolling joint; loose outside steering in FJM mode (Sec. III-C).
+* **Tendons.**  The quasi-static model's law: one length-controlled tendon through
+  every deployed joint, ``T = k_tendon * sp(sum_i c (l(q_i) - l(0)) + pull)``, the
+  motor drawing in the eq. (1) length change that takes the head to its commanded
+  bend; applied as generalised torques with the exact eq. (1) moment arm
+  ``r sin(alpha - q/2)`` on both hinges of each rolling joint; loose after the jam in
+  FJM mode (Sec. III-C).  Older parameter sets (``k_steer`` drive, exact target) are
+  still understood.
 * **Walls and friction.**  True Coulomb contact friction ``mu_wall``; the FJM channel
   friction as the model's dead loads while an FJM slides through the body.
 * **Quasi-statics.**  Light segments, damped joints and slow, smooth motions; ring

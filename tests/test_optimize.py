@@ -36,10 +36,7 @@ def problem(name):
 def optimised(name):
     key = ("r", name)
     if key not in _CACHE:
-        prob = problem(name)
-        # the partition local search is exercised on the 2D problems (the 3D solves with
-        # obstacles cost ~10x more each)
-        _CACHE[key] = O.optimize(prob, simulate=False, local_rounds=0 if prob.dim == 3 else 1)
+        _CACHE[key] = O.optimize(problem(name), simulate=False)
     return _CACHE[key]
 
 

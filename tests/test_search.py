@@ -313,3 +313,33 @@ def test_tip_turns_towards_the_goal_approach_direction():
                                                -1, 1))))
     assert res.diagnostics["approach_error_deg"] == pytest.approx(ang, abs=1e-9)
     assert ang < 15.0
+
+
+def _detour_problem():
+    """A tube opening into a round chamber with a post on the straight line to the goal:
+    the route runs through the post, so following it fails and the body must go round."""
+    d = {"format": FORMAT, "name": "detour", "dim": 2, "bend_mode": "sharp", "margin_mm": 0.5,
+         "entry": {"position_mm": [0.0, 0.0], "direction": [0.0, 1.0]},
+         "channel": [{"inner_diameter_mm": 20.0,
+                      "pieces": [{"kind": "straight", "length_mm": 52.0}]}],
+         "chamber": [{"name": "room", "shape": "sphere", "center_mm": [0.0, 110.0],
+                      "radius_mm": 75.0}],
+         "obstacle": [{"name": "post", "shape": "sphere", "center_mm": [0.0, 100.0],
+                       "radius_mm": 4.0}],
+         "goal": {"position_mm": [0.0, 165.0], "tolerance_mm": 2.0}}
+    return problem_from_dict(d)
+
+
+def test_obstacle_on_the_route_is_avoided():
+    """Regression: with the route guide alone no seed reached the goal in 10 s (the guide
+    pulls the body back into the post); the unguided attempts that alternate with the
+    guided ones go round it."""
+    problem = _detour_problem()
+    assert search.diagnose(problem) == []
+    res = search.find_path(problem, seed=0, time_limit=20.0)
+    independent_check(problem, res)
+    assert res.diagnostics["guided"] is False
+    # the body passes the post: some joint point is beside it, none through it
+    pts = res.points[:, :2]
+    beside = (np.abs(pts[:, 1] - 0.100) < 0.010) & (np.abs(pts[:, 0]) > 0.004 + 0.0075)
+    assert beside.any()

@@ -136,7 +136,8 @@ def _cli_times(progress, repeats):
                                 str(ROOT / "problems" / f"{name}.toml"), "-o",
                                 f"/tmp/jsnake-bench-{name}.plan.json"],
                                capture_output=True, text=True, cwd=ROOT)
-            ts.append(time.perf_counter() - t0 if r.returncode == 0 else float("nan"))
+            ok = r.returncode == 0 and "vs tendon-only" in r.stdout
+            ts.append(time.perf_counter() - t0 if ok else float("nan"))
         progress(f"jsnake plan {name}: {_med(ts):.2f} s")
         out.append((name, ts))
     return out
@@ -284,7 +285,8 @@ def run(args, progress) -> str:
                  f"{_med(r['opt_time']) * 1e3:.0f} [{tlo * 1e3:.0f}-{thi * 1e3:.0f}] | "
                  f"{r['n_solves']} | {r['sim_time'] * 1e3:.0f} |")
     L += ["", "Whole `jsnake plan FILE -o plan.json` in a fresh process (start-up, search, "
-          "optimise, strategy simulations, tendon-only prediction, schedule, write):", ""]
+          "optimise, strategy simulations, tendon-only prediction, schedule, write; a run "
+          "that printed no prediction counts as n/a):", ""]
     for name, ts in cli:
         lo, hi = _spread(ts)
         L.append(f"- {name}: {_med(ts):.2f} s [{lo:.2f}-{hi:.2f}]")

@@ -199,9 +199,10 @@ def make_preview(plan_path, output, *, animate=None, problem_path=None, compare=
     sims = dict(sims or {})          # mode -> Prediction (with the per-state bodies)
     if isinstance(compare, dict):  # predictions computed by the caller
         extra = compare
-    elif compare:
-        extra, n = comparison_predictions(plan, problem, keep=sims)
-        notes += n
+    pred_notes: list[str] = []
+    if compare is True:
+        extra, pred_notes = comparison_predictions(plan, problem, keep=sims)
+        notes += pred_notes
     if compare is not False and problem.dim == 2:
         # the plan's own mode, simulated for its bodies (final shape, animation)
         from ..preview import plan_predictions
@@ -213,7 +214,7 @@ def make_preview(plan_path, output, *, animate=None, problem_path=None, compare=
                     notes.append(f"no predicted {mode} body: simulation failed ({exc})")
     bodies = {m: np.asarray(p.steps[-1].points) for m, p in sims.items() if p.steps}
     manifest = save_preview(plan, problem, output, compare=extra, dpi=dpi, bodies=bodies,
-                            missing="; ".join(notes) if notes else None)
+                            missing="; ".join(pred_notes) if pred_notes else None)
     if animate:
         from ..preview import plan_predictions
         main = next(iter(plan_predictions(plan).values()), {})
@@ -239,7 +240,9 @@ def run(args) -> int:
     manifest, notes = make_preview(args.plan, out, animate=args.animate,
                                    problem_path=args.problem, compare=not args.no_compare,
                                    dpi=args.dpi, frames=args.frames)
-    for n in notes + list(manifest.notes):
+    said = " ".join(notes)
+    for n in notes + [m for m in manifest.notes
+                      if not (m.endswith("prediction available") and "prediction" in said)]:
         print(f"jsnake preview: note: {n}", file=sys.stderr)
     if args.json:
         print(json.dumps(manifest.to_json(), indent=2))

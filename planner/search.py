@@ -80,10 +80,12 @@ seeds; full numbers per planner in ``bench/search.md``, from ``jsnake bench sear
   EST, 20 seeds: plain clipping to the bend limit left the worst seed at 0.29 mm (bends
   stuck at the limit); with an active set (bends at the limit whose descent points
   outwards are held) the worst seed keeps 1.20 mm.  gastric_3d, 8 seeds: 0.23 -> 0.58 mm.
-* planners (``bench/search.md``, 20 seeds): RRT, KPIECE1 and EST all solve the 2D
-  problems 20/20 in 40-130 ms; in 3D EST is fastest (gastric 0.41 s, borescope 0.53 s
-  median, against RRT 0.64 / 0.82 s and KPIECE1 2.4 s / 0.66 s, 19/20 on gastric), so
-  EST is the default.
+* planners (``bench/search.md``, 20 seeds each, three full runs under load 3-6): RRT,
+  KPIECE1 and EST solve every shipped problem 20/20 (KPIECE1 19/20 on gastric_3d once);
+  2D medians 30-130 ms for all three (CPU 26-43 ms); gastric_3d medians RRT 0.33-0.81 s,
+  EST 0.41-0.69 s, KPIECE1 1.5-2.4 s; borescope_3d 0.27-0.82 s for all.  RRT and EST are
+  within the run-to-run noise; EST is the default (lowest or equal 2D medians in every
+  run, 2-4x fewer propagations than KPIECE1).
 
 *Clearance field.*  :func:`planner.geometry.signed_distance` costs ~75 us per call of 16
 points in 2D and ~0.5 ms in 3D (24 tube pieces), too slow for a propagator called 10^3-

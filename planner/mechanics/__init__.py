@@ -194,7 +194,7 @@ def simulate(problem, bends, directions=None, cycles=None, mode: str = "fjm",
     model = sim.model
     p = sim.base_p.copy()
     p[model.sl["seg_on"]] = (np.arange(model.n) < n_dep).astype(float)
-    zp = np.zeros(model.n + 1)
+    zp = np.zeros(model.nz)
     zp[:n_dep] = sb[:n_dep]
     evp = model.evaluate(zp, p)
     planned = np.vstack([[env.entry[0], env.entry[1]], evp["pp"][:n_dep]])

@@ -7,23 +7,23 @@ them (used numerically by the FTL simulator and symbolically, with exact
 implicit derivatives, by :mod:`planner.mechanics.surrogate`), and a function that
 reports contact forces and body geometry.
 
-Unknowns ``z = (q_0 .. q_{n-1}, T)``: the signed joint bends (rad, > 0 = left
+Unknowns ``z = (q_0 .. q_{n-1}, T_L, T_R)``: the signed joint bends (rad, > 0 = left
 turn, docs/conventions.md), chain joint 0 being the most proximal deployed
-joint, and the tension T (N) of the active tendon.  Parameters ``p`` are one
+joint, and the tensions (N) of the left and right tendon.  Parameters ``p`` are one
 packed vector; :class:`Layout` names its slices.
 
 Energy (all terms SI; sources in docs/mechanics.md):
 
 * joints: ``1/2 sum_i K_i (q_i - Q_i)^2`` with K_i, Q_i the sum of the body and
   every FJM spanning joint i (combined stiffness and stiffness-weighted rest);
-* tendon: the joint moments ``T c_i dl_sigma/dq_i``, ``l_sigma(q) = 2r (1 - cos(alpha -
-  sigma q/2))`` the in-plane tendon passage length of eq. (1) (sigma = +1 left tendon,
-  -1 right); the tendon is anchored in the tip segment and runs through every deployed
-  joint, so one tension loads all of them.  It is length-controlled by its motor (Sec.
-  IV: lengths from eq. 1): ``T = kt * sp(sum_i c_i (l_sigma(q_i) - l_sigma(0)) + pull)``
-  when the tendon is held (``steer`` = 1; >= 0: a tendon cannot push), ``T = 0`` when it
-  is loose; ``pull`` (m) is how far the motor has drawn it in, ``kt`` (N/m) the axial
-  stiffness of tendon and drive;
+* tendons: the joint moments ``T_s c_i dl_s/dq_i``, ``l_s(q) = 2r (1 - cos(alpha -
+  sigma_s q/2))`` the in-plane passage length of eq. (1) (s = L: sigma +1, R: -1); each
+  tendon is anchored in the tip segment and runs through every deployed joint, so one
+  tension loads all of them.  Each is length-controlled by its motor (Sec. IV: lengths
+  from eq. 1): ``T_s = kt * sp(sum_i c_i (l_s(q_i) - l_s(0)) + pull_s)`` while it is
+  held (``steer_s`` = 1; >= 0: a tendon cannot push), ``T_s = 0`` when it is loose;
+  ``pull_s`` (m) is how far the motor has drawn it in, ``kt`` (N/m) the axial stiffness
+  of tendon and drive;
 * walls: ``1/2 k_c w sp(g)^2`` per body sample and wall side, ``g`` the penetration of
   the 15 mm body into the tube of the assigned centreline piece (lateral offset, fixed
   piece per solve), ``sp`` a C1 positive part (exactly zero out of contact); checkpoint
@@ -77,8 +77,8 @@ class Layout:
 
     def sizes(self):
         n, ns = self.n, self.n_samples
-        return [("K", n), ("Q", n), ("tc", n), ("sigma", 1), ("steer", 1),
-                ("pull", 1), ("kt", 1), ("base", 3), ("s_first", 1), ("seg_on", n),
+        return [("K", n), ("Q", n), ("tc", n), ("steer", 2),
+                ("pull", 2), ("kt", 1), ("base", 3), ("s_first", 1), ("seg_on", n),
                 ("samp_a", 2 * ns), ("samp_n", 2 * ns), ("samp_R", ns), ("samp_w", ns),
                 ("samp_F", 2 * ns),
                 ("ring_t", n), ("ring_c", 2 * n), ("ring_n", 2 * n), ("ring_R", n),
@@ -120,7 +120,8 @@ class ChainModel:
         self.sl = self.layout.slices()
         self.k_contact = float(k_contact)
         self.eps = float(eps)
-        z = ca.SX.sym("z", self.n + 1)
+        self.nz = self.n + 2
+        z = ca.SX.sym("z", self.nz)
         p = ca.SX.sym("p", self.layout.size)
         self.z_sym, self.p_sym = z, p
         E, cons, out = self._build(z, p)
@@ -141,7 +142,7 @@ class ChainModel:
         L, R, r, alpha = sp.segment_length, sp.radius, sp.cap_radius, sp.tendon_polar
         n, S, sl = self.n, self.S, self.sl
         kc, eps = self.k_contact, self.eps
-        q, T = z[:n], z[n]
+        q, TL, TR = z[:n], z[n], z[n + 1]
         P = {k: p[v] for k, v in sl.items()}
 
         def tvec(a):
@@ -173,15 +174,17 @@ class ChainModel:
         for i in range(n):
             E += 0.5 * self.k_limit * (smooth_pos(q[i] - qmax, 1e-3) ** 2
                                        + smooth_pos(-q[i] - qmax, 1e-3) ** 2)
-        # tendon (eq. 1, in-plane passage length of the left/right tendon)
-        sig = P["sigma"]
-        ltend = 2 * r * (1 - ca.cos(alpha - sig * q / 2))
-        # tendon: length-controlled (drawn in by ``pull``), elastic (kt N/m), tension >= 0
-        # (a tendon cannot push); stretch = passage length beyond the available length
+        # tendons (eq. 1, in-plane passage lengths of the left and right tendon), each
+        # length-controlled (drawn in by ``pull``), elastic (kt N/m), tension >= 0 (a
+        # tendon cannot push): stretch = passage length beyond the available length
         l0 = 2 * r * (1 - ca.cos(alpha))
-        stretch = ca.sum1(P["tc"] * (ltend - l0)) + P["pull"]
-        cons = T - P["steer"] * P["kt"] * smooth_pos(stretch, 1e-5)
-        self._tendon_work = T * ca.sum1(P["tc"] * ltend)
+        lL = 2 * r * (1 - ca.cos(alpha - q / 2))
+        lR = 2 * r * (1 - ca.cos(alpha + q / 2))
+        stL = ca.sum1(P["tc"] * (lL - l0)) + P["pull"][0]
+        stR = ca.sum1(P["tc"] * (lR - l0)) + P["pull"][1]
+        cons = ca.vertcat(TL - P["steer"][0] * P["kt"] * smooth_pos(stL, 1e-5),
+                          TR - P["steer"][1] * P["kt"] * smooth_pos(stR, 1e-5))
+        self._tendon_work = TL * ca.sum1(P["tc"] * lL) + TR * ca.sum1(P["tc"] * lR)
         # walls (tube samples)
         samp_f, samp_fv = [], []
         sa, sn = P["samp_a"], P["samp_n"]
@@ -242,7 +245,6 @@ class ChainModel:
         """A zero parameter vector with sensible neutral values (K = 1, w = 0)."""
         p = np.zeros(self.layout.size)
         p[self.sl["K"]] = 1.0
-        p[self.sl["sigma"]] = 1.0
         p[self.sl["samp_R"]] = 1.0
         p[self.sl["ring_R"]] = 1.0
         return p
@@ -255,8 +257,8 @@ class ChainModel:
     def solve(self, z0: np.ndarray, p: np.ndarray, tol: float = 1e-9, max_iter: int = 80):
         """Damped Newton on the equilibrium equations from ``z0`` (numeric, same graph).
 
-        Returns ``(z (n+1,), max |residual|)``; the residual's units are N m (joint
-        moments) and rad (steering constraint)."""
+        Returns ``(z (n+2,), max |residual|)``; the residual's units are N m (joint
+        moments) and N (tendon tensions)."""
         num = self._numeric()
         z = np.array(z0, float)
         r, J = num.resjac(z, p)
@@ -380,7 +382,7 @@ class _NumericFns:
         self.compiled = comp is not None
         rj = comp["residual_jac"] if comp else model.residual_jac
         rep = comp["report"] if comp else model.report
-        self.nz = model.n + 1
+        self.nz = model.nz
         self.np_ = model.layout.size
         self._z = np.zeros(self.nz)
         self._p = np.zeros(self.np_)

@@ -138,7 +138,7 @@ class FtlSimulator:
         self.tube_extra = 0.0   # m added to the tube radius (paper rig: rings narrowest)
         self.fn_by_body = {}    # body segment id -> last sample contact forces (N)
         self.phi_by_body = {}   # body segment id -> last heading (rad)
-        self.T = 0.0
+        self.T = np.zeros(2)
         self.records: list[StateRecord] = []
         self.max_residual = 0.0
         self.unconverged = 0
@@ -150,9 +150,8 @@ class FtlSimulator:
             for f in self.fjms:
                 f.jammed = False
                 self.riding.add(f.index)
-        self.steer_on = False
-        self.tendon_pull = 0.0
-        self.tendon_sigma = 1.0
+        self.tendon_pull = np.zeros(2)      # m drawn in, left and right tendon
+        self.tendon_held = np.zeros(2)      # 1 = length held by its motor, 0 = loose
         self.cycle_index = -1
         self.loads = None
 
@@ -209,8 +208,7 @@ class FtlSimulator:
         tc = np.zeros(n)
         tc[:mj] = self.params.tendon_coupling
         P[sl["tc"]] = tc
-        P[sl["sigma"]] = self.tendon_sigma
-        P[sl["steer"]] = 1.0 if (self.steer_on and mj) else 0.0
+        P[sl["steer"]] = self.tendon_held if mj else 0.0
         P[sl["pull"]] = self.tendon_pull
         P[sl["kt"]] = self.params.k_tendon
         # dead loads
@@ -280,11 +278,11 @@ class FtlSimulator:
         return idx, s
 
     def _warm(self, mj):
-        z = np.zeros(self.N + 1)
+        z = np.zeros(self.model.nz)
         for i in range(mj):
             b = mj - 1 - i
             z[i] = self.z_by_body.get(b, 0.0)
-        z[self.N] = self.T
+        z[self.N:] = self.T
         return z
 
     # ------------------------------------------------------------------ a state
@@ -333,7 +331,7 @@ class FtlSimulator:
             self.unconverged += 1
         for i in range(mj):
             self.z_by_body[mj - 1 - i] = float(z[i])
-        self.T = float(z[self.N])
+        self.T = np.array(z[self.N:], float)
         self._record(kind, duration, P, z, mj, res)
 
     def _record(self, kind, duration, P, z, mj, res):
@@ -390,7 +388,7 @@ class FtlSimulator:
         self.records.append(StateRecord(
             kind, self.cycle_index, self.ell, tip_s, phase, float(duration),
             np.asarray(z[:mj], float).copy(), pts, ring_force, passing, wall, peak,
-            float(z[self.N]) if mj else 0.0, float(res), rects))
+            float(np.max(z[self.N:])) if mj else 0.0, float(res), rects))
 
     def _rects(self, ev, mj, stub_pole, P):
         e = self.env.entry
@@ -472,8 +470,8 @@ class FtlSimulator:
             # step 4: jam the first FJM (records its rest shape)
             self._jam(fa, ci)
             self.solve_state("jam", p.switch_time)
-            self.steer_on = False
-            self.T = 0.0
+            self.tendon_held[:] = 0.0
+            self.T = np.zeros(2)
             self.solve_state("slack", p.steer_time)
             # steps 5-8: the other FJMs
             for fi in rest:
@@ -542,40 +540,47 @@ class FtlSimulator:
         r, a = self.spec.cap_radius, self.spec.tendon_polar
         return 2 * r * (1 - np.cos(a - sigma * np.asarray(q, float) / 2))
 
+    def _pull_for(self, q, sigma):
+        """m the motor must draw tendon ``sigma`` in for its passage at bends q (rad) to
+        be just taut (eq. 1 summed over the deployed joints)."""
+        l0 = self.tendon_passage(0.0, sigma)
+        return -float(np.sum(self.params.tendon_coupling * (self.tendon_passage(q, sigma)
+                                                            - l0)))
+
     def _steer(self, target, k):
         """Steer the k head joints towards ``(1 - steer_error) * target`` (signed rad).
 
-        The motor draws the tendon of the bend side in by the eq. (1) length change that
-        bends the head joints from their current angles to the commanded one, starting
-        from the tendon just taut at the current shape (Sec. IV: tendon lengths from
-        eq. 1; the tendon is loose before a steer in FJM mode).  The achieved bend follows
-        from the equilibrium: in FJM mode the jammed rails keep the rest of the body, in
-        tendon-only mode the whole soft body shares the pull."""
+        The tendon of the bend side is drawn in by the eq. (1) length change that takes
+        the head joints from their current angles to the command, from the tendon just
+        taut at the current shape (Sec. IV, "precise length adjustments for both tendons
+        ... based on the steering angle and joint dimensions"; Sec. III: "the tendon
+        stepper motors are controlled to bend the head segment"); the other tendon is
+        loose.  The achieved bends follow from the equilibrium (docs/mechanics.md,
+        "tendon drive"): in FJM mode the jammed rails keep the rest of the body, in
+        tendon-only mode the whole soft body shares the pull.  A straight head needs no
+        new pull: in FJM mode both tendons stay loose, in tendon-only mode the held
+        tendon stays as it is (the motor keeps its length, Sec. V-B TDCR)."""
         e = self.params.steer_error
         mj, _frac, _u = self._joint_world()
         if abs(target) <= 1e-12:
-            if self.mode == "fjm" or not self.steer_on:
-                # a straight head needs no tendon: both slack
-                self.steer_on = False
-                self.solve_state("steer", self.params.steer_time)
-                return
-            sigma = self.tendon_sigma       # tendon-only: keep holding the body's shape
-        else:
-            sigma = 1.0 if target >= 0 else -1.0
+            if self.mode == "fjm":
+                self.tendon_held[:] = 0.0
+            self.solve_state("steer", self.params.steer_time)
+            return
         cmd = (1.0 - e) * target
-        z = self._warm(mj)
-        q = z[:mj]
         kk = min(k, mj)
-        qa = q.copy()
+        sigma = 1.0 if target >= 0 else -1.0
+        side = 0 if sigma > 0 else 1
+        z = self._warm(mj)
+        qa = z[:mj].copy()
         if kk:
             qa[mj - kk:] = cmd
-        l0 = self.tendon_passage(0.0, sigma)
-        c = self.params.tendon_coupling
-        self.tendon_pull = -float(np.sum(c * (self.tendon_passage(qa, sigma) - l0)))
-        if sigma != self.tendon_sigma:
-            self.T = 0.0
-        self.tendon_sigma = sigma
-        self.steer_on = True
+        self.tendon_pull = np.zeros(2)
+        self.tendon_pull[side] = self._pull_for(qa, sigma)
+        if self.tendon_held[side] == 0.0:
+            self.T = np.zeros(2)
+        self.tendon_held[:] = 0.0
+        self.tendon_held[side] = 1.0
         self.solve_state("steer", self.params.steer_time)
 
     def _jam(self, f, ci):

@@ -11,7 +11,8 @@ planned bends scaled by the steering error, ``Q_i = (1 - e) b_i``, stiffness
 joint (eq. (1) offset term above 10 deg, docs/mechanics.md) as dead loads; walls and
 checkpoint rims as in the simulator, with pieces assigned from a numeric reference
 path (re-assign between NLP solves with ``ForceTerms.assign``).  Tendon-only mode --
-vented FJMs (rest straight), the head joint steered to its planned bend.
+vented FJMs (rest straight), the head joint steered to its planned bend by the
+length-controlled tendon of its side (docs/mechanics.md, "tendon drive").
 
 Usage (O)::
 
@@ -163,23 +164,25 @@ def casadi_force_terms(problem, signed_bends, mode: str = "fjm",
                 mom.append(0)
         loadF = ca.vec(ca.horzcat(ca.vertcat(*Fx), ca.vertcat(*Fy)).T)
         tc = ca.DM(np.where(on > 0, params.tendon_coupling, 0.0))
-        steer = 1.0 if mode == "tdcr" else 0.0
-        sig = ca.if_else(b[m - 1] >= 0, 1, -1) if mode == "tdcr" else 1.0
         if mode == "tdcr":
-            # the length-controlled tendon drawn in by the eq. (1) change that bends the
-            # head joint from straight to its (steer-error-scaled) planned bend
+            # the tendon of the head's bend side drawn in by the eq. (1) change that bends
+            # the head joint from straight to its (steer-error-scaled) planned bend
             r_c, a_t = spec.cap_radius, spec.tendon_polar
             l0 = 2 * r_c * (1 - math.cos(a_t))
-            lh = 2 * r_c * (1 - ca.cos(a_t - sig * (1 - e) * b[m - 1] / 2))
-            pull = -params.tendon_coupling * (lh - l0)
+            qh = (1 - e) * b[m - 1]
+            pull = ca.vertcat(
+                -params.tendon_coupling * (2 * r_c * (1 - ca.cos(a_t - qh / 2)) - l0),
+                -params.tendon_coupling * (2 * r_c * (1 - ca.cos(a_t + qh / 2)) - l0))
+            steer = ca.vertcat(ca.if_else(b[m - 1] > 0, 1, 0), ca.if_else(b[m - 1] < 0, 1, 0))
         else:
-            pull = 0.0
+            pull = ca.DM.zeros(2)
+            steer = ca.DM.zeros(2)
         na = S * N * 6
         samp = Pa[off: off + na]
         ring = Pa[off + na: off + per_stage]
         off += per_stage
         parts = {
-            "K": K, "Q": Q, "tc": tc, "sigma": sig, "steer": steer,
+            "K": K, "Q": Q, "tc": tc, "steer": steer,
             "pull": pull, "kt": params.k_tendon, "base": ca.DM(base[sl["base"]]),
             "s_first": 0.0, "seg_on": onDM,
             "samp_a": samp[0: 2 * S * N], "samp_n": samp[2 * S * N: 4 * S * N],
@@ -193,7 +196,7 @@ def casadi_force_terms(problem, signed_bends, mode: str = "fjm",
         pvec = ca.vertcat(*[ca.MX(parts[name]) if not isinstance(parts[name], ca.MX)
                             else parts[name] for name, _size in model.layout.sizes()])
         rf = _rootfinder(model)
-        z0 = ca.vertcat(Q * 0 + ca.vertcat(*[b[i] if i < m else 0 for i in range(N)]), 0)
+        z0 = ca.vertcat(Q * 0 + ca.vertcat(*[b[i] if i < m else 0 for i in range(N)]), 0, 0)
         z = rf(z0, pvec)
         rep = model.report(z, pvec)
         out = dict(zip(model.report_names, rep, strict=True))
@@ -245,7 +248,7 @@ def _assign_values(model, env, spec, stages, bends, tube_extra=0.0):
         p[sl["base"]] = list(env.entry)
         on = (np.arange(N) < m).astype(float)
         p[sl["seg_on"]] = on
-        z = np.zeros(N + 1)
+        z = np.zeros(model.nz)
         z[:m] = bends[:m]
         ev = model.evaluate(z, p)
         pm, phi = ev["pm"], ev["phi"].ravel()

@@ -19,7 +19,7 @@ from planner.mechanics import (
     strategy_order,
 )
 from planner.mechanics.chain import SAMPLE_T
-from planner.mechanics.ftl import fjm_friction, fjm_passage, get_model
+from planner.mechanics.ftl import fjm_friction, fjm_friction_mean, fjm_passage, get_model
 from planner.mechanics.params import load_params
 from planner.robot import RobotSpec
 
@@ -263,6 +263,21 @@ def test_fjm_friction_grows_with_bend_and_notably_above_10_deg():
     extra = 500.0 * (fjm_passage(over, outer, SPEC.fjm_polar, SPEC.cap_radius)
                      - fjm_passage(10 * DEG, outer, SPEC.fjm_polar, SPEC.cap_radius))
     assert f[2] == pytest.approx(15 * DEG + extra, rel=1e-6)
+
+
+def test_fjm_friction_is_the_same_for_every_channel_and_the_mean_of_eq1():
+    # docs/mechanics.md "Friction of the FJMs": one friction per joint passage for all four
+    # FJMs, the eq. (1) offset term averaged over the channel azimuths (45..315 deg); at
+    # 15 deg the outer channels' passages grow 0.68 mm beyond 10 deg and the inner ones
+    # 0.19 mm (eq. 1), so the mean excess is 0.435 mm
+    p = MechanicsParams(fjm_friction_base=0.0, fjm_friction_per_rad=0.0,
+                        fjm_offset_friction=1000.0)
+    bend = np.array([5 * DEG, 15 * DEG])
+    f = fjm_friction_mean(SPEC, p, bend)
+    each = [fjm_friction(SPEC, p, bend, az) for az in SPEC.fjm_azimuths]
+    assert np.allclose(f, np.mean(each, axis=0), rtol=1e-12)
+    assert f[0] == 0.0
+    assert f[1] == pytest.approx(1000.0 * 0.435e-3, rel=0.02)
 
 
 def test_strategy_orders_and_bad_inputs():

@@ -46,11 +46,9 @@ def _max_cell(table) -> float:
     ("c_gentle", "middle", "phase2"),
     # Table II: S-Sharp middle, phase II: Tendon 418 +- 40, ES1..ES4 103..111 mN
     ("s_sharp", "middle", "phase2"),
-    # Table II: S-Sharp middle, phase III: Tendon 340 +- 49, ES1..ES4 52..63 mN.  Known
-    # structural miss (docs/calibration.md "Reading the fit"): the model's tendon-only body
-    # does not touch the middle ring once the tip has passed the top.
-    pytest.param("s_sharp", "middle", "phase3", marks=pytest.mark.xfail(
-        strict=True, reason="model: tendon-only NT at the S-Sharp middle ring in phase III")),
+    # Table II: S-Sharp middle, phase III: Tendon 340 +- 49, ES1..ES4 52..63 mN (M's model
+    # had the tendon-only body NT there; the tendon anchored in the tip fixed it)
+    ("s_sharp", "middle", "phase3"),
 ])
 def test_fjm_assisted_below_tendon_only_where_table2_has_both(scenario, checkpoint, phase):
     t = tables(scenario)
@@ -96,3 +94,15 @@ def test_bottom_checkpoint_no_touch_for_fjm_as_in_table2():
     for scenario in ("c_gentle", "s_sharp"):
         for es in COLUMNS[1:]:
             assert all(v == 0.0 for v in tables(scenario)[es]["bottom"].values())
+
+
+def test_es_spread_s_sharp_was_32_to_128_pct_now_a_few_pct():
+    # regression: with a side-dependent FJM friction the S-Sharp middle cells spread
+    # (max - min) / mean = 0.32 (phase II) and 1.23 (phase III) over ES1..ES4 (M's fit);
+    # Table II: 103..111 mN (0.07) and 52..63 mN (0.19), "the forwarding order of FJMs has
+    # only a minor impact" (Sec. V-B).  The cells must stay within 10 % of their mean.
+    t = tables("s_sharp")
+    for phase in ("phase2", "phase3"):
+        v = [t[es]["middle"][phase] for es in COLUMNS[1:]]
+        assert min(v) > 0
+        assert (max(v) - min(v)) / np.mean(v) < 0.10, (phase, v)

@@ -46,7 +46,7 @@ def test_single_joint_under_a_known_couple_bends_by_m_over_k():
     p[sl["K"]][0] = K
     p[sl["Q"]][0] = Q
     p[sl["load_m"]][0] = m
-    z, res = model.solve(np.zeros(13), p)
+    z, res = model.solve(np.zeros(model.nz), p)
     assert res < 1e-9
     assert z[0] == pytest.approx(Q + m / K, abs=1e-9)
     assert np.allclose(z[1:12], 0.0, atol=1e-12)
@@ -68,13 +68,14 @@ def test_length_controlled_tendon_balances_the_joint_moment_of_eq1():
     K, kt, cmd = 0.01, 5e4, 10 * DEG
     p[sl["K"]][0] = K
     p[sl["tc"]][0] = 1.0
-    p[sl["steer"]] = 1.0
-    p[sl["pull"]] = l(0.0) - l(cmd)
+    p[sl["steer"]] = (1.0, 0.0)           # left tendon held, right loose
+    p[sl["pull"]] = (l(0.0) - l(cmd), 0.0)
     p[sl["kt"]] = kt
-    z, res = model.solve(np.zeros(13), p)
+    z, res = model.solve(np.zeros(model.nz), p)
     q, T = z[0], z[12]
     assert res < 1e-9
     assert T == pytest.approx(kt * (l(q) - l(0.0) + p[sl["pull"]][0] - 0.5e-5), rel=1e-9)
+    assert z[13] == 0.0                   # the loose right tendon
     assert K * q == pytest.approx(T * r * math.sin(a - q / 2), rel=1e-6)
     assert 0.9 * cmd < q < cmd
 
@@ -89,16 +90,16 @@ def test_one_tendon_tension_loads_every_deployed_joint():
     r, a = SPEC.cap_radius, SPEC.tendon_polar
     p[sl["K"]][:4] = 0.05
     p[sl["tc"]][:4] = 1.0
-    p[sl["steer"]] = 1.0
-    p[sl["pull"]] = 4e-4
+    p[sl["steer"]] = (1.0, 0.0)
+    p[sl["pull"]] = (4e-4, 0.0)
     p[sl["kt"]] = 5e4
-    z, res = model.solve(np.zeros(13), p)
+    z, res = model.solve(np.zeros(model.nz), p)
     q, T = z[:4], z[12]
     assert res < 1e-9 and T > 0
     assert np.allclose(q, q[0], rtol=1e-9) and q[0] > 0.5 * DEG
     assert np.allclose(0.05 * q, T * r * np.sin(a - q / 2), rtol=1e-6)
-    p[sl["steer"]] = 0.0
-    z, res = model.solve(np.zeros(13), p)
+    p[sl["steer"]] = (0.0, 0.0)
+    z, res = model.solve(np.zeros(model.nz), p)
     assert res < 1e-9 and z[12] == 0.0 and np.allclose(z[:4], 0.0, atol=1e-12)
 
 
@@ -115,7 +116,7 @@ def test_segment_resting_on_the_wall_carries_half_its_weight():
     p = _free_params(model, 1)
     p[sl["K"]][0] = 1e-6
     p[sl["weight"]] = params.segment_mass * env.gravity
-    z = np.zeros(13)
+    z = np.zeros(model.nz)
     for _ in range(3):
         ev = model.evaluate(z, p)
         pm, phi = ev["pm"], ev["phi"].ravel()
@@ -217,12 +218,12 @@ def test_numpy_newton_and_casadi_rootfinder_agree():
     p[sl["load_m"]][:6] = rng.normal(0, 2e-4, 6)
     p[sl["load_F"]][:12] = rng.normal(0, 0.05, 12)
     p[sl["tc"]][:6] = 1.0
-    p[sl["steer"]] = 1.0
-    p[sl["pull"]] = 3e-4
+    p[sl["steer"]] = (1.0, 1.0)           # both tendons held (antagonistic)
+    p[sl["pull"]] = (3e-4, -1e-4)
     p[sl["kt"]] = 5e4
-    z_np, res = model.solve(np.zeros(13), p)
+    z_np, res = model.solve(np.zeros(model.nz), p)
     rf = ca.rootfinder("rf_test", "newton", model.residual, {"abstol": 1e-12})
-    z_ca = np.asarray(rf(np.zeros(13), p)).ravel()
+    z_ca = np.asarray(rf(np.zeros(model.nz), p)).ravel()
     assert res < 1e-9
     assert np.allclose(z_np, z_ca, atol=1e-9)
 

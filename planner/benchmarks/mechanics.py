@@ -42,6 +42,7 @@ def run(args, progress) -> str:
     import casadi as ca
 
     from ..mechanics import casadi_force_terms, load_params, simulate
+    from ..mechanics.ftl import wait_compiled_models
     from ..problem import load_problem
     reps = 3 if getattr(args, "quick", False) else int(getattr(args, "mech_repeats", 15))
     params = load_params()
@@ -53,6 +54,7 @@ def run(args, progress) -> str:
         b, d = np.abs(sb), np.where(sb >= 0, 0.0, math.pi)
         for mode in ("fjm", "tdcr"):
             simulate(prob, b, d, mode=mode, params=params, record_rects=False)  # warm-up
+            wait_compiled_models()   # time the compiled code, not the VM meanwhile
             ts = []
             for _ in range(reps):
                 t0 = time.perf_counter()

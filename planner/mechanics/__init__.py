@@ -132,7 +132,7 @@ def reference_env(spec, signed_bends, radius: float = 0.010, ring_s=None, gravit
     p = model.empty_params()
     sl = model.sl
     p[sl["seg_on"]] = 1.0
-    z = np.concatenate([np.asarray(signed_bends, float), [0.0]])
+    z = np.concatenate([np.asarray(signed_bends, float), np.zeros(model.nz - n)])
     ev = model.evaluate(z, p)
     pts = [np.zeros(2)]
     for i in range(n):

@@ -249,6 +249,11 @@ class ChainModel:
         p[self.sl["ring_R"]] = 1.0
         return p
 
+    def wait_compiled(self, timeout: float = 300.0) -> bool:
+        """Wait for this model's background C compilation (see ``_NumericFns``); True if
+        the compiled library is in use afterwards."""
+        return self._numeric().wait_compiled(timeout)
+
     def _numeric(self):
         if self._num is None:
             self._num = _NumericFns(self)
@@ -333,60 +338,119 @@ def _cache_dir():
     return Path(d)
 
 
-def _compiled(funcs, tag: str):
-    """Compile CasADi functions to a shared library (gcc -O1), cached on disk by content
-    hash; returns {name: external Function} or None (no compiler, JSNAKE_NO_JIT=1)."""
+def _jit_source(funcs, tag: str):
+    """(C source, cached .so path) of CasADi functions, or None if JIT is off
+    (``JSNAKE_NO_JIT=1``) or there is no gcc."""
     import hashlib
     import os
     import shutil
-    import subprocess
-    import tempfile
     if os.environ.get("JSNAKE_NO_JIT") or shutil.which("gcc") is None:
         return None
     try:
-        tmpd = tempfile.mkdtemp(prefix="jsnake-cg-")
-        cname = f"jsnake_{tag}.c"
-        cg = ca.CodeGenerator(cname, {"with_header": False})
+        cg = ca.CodeGenerator(f"jsnake_{tag}.c", {"with_header": False})
         for f in funcs:
             cg.add(f)
         src = cg.dump()
-        h = hashlib.sha256(src.encode()).hexdigest()[:16]
-        cache = _cache_dir()
-        cache.mkdir(parents=True, exist_ok=True)
-        so = cache / f"jsnake_{tag}_{h}.so"
-        if not so.exists():
-            cpath = os.path.join(tmpd, cname)
+    except Exception:  # noqa: BLE001 - no code generation: the VM
+        return None
+    h = hashlib.sha256(src.encode()).hexdigest()[:16]
+    return src, _cache_dir() / f"jsnake_{tag}_{h}.so"
+
+
+def _build_so(src: str, so) -> bool:
+    """Compile C source to the shared library ``so`` (gcc -O1; temp file + rename, so
+    concurrent processes never see a half-written library).  True on success."""
+    import os
+    import subprocess
+    import tempfile
+    try:
+        so.parent.mkdir(parents=True, exist_ok=True)
+        with tempfile.TemporaryDirectory(prefix="jsnake-cg-") as tmpd:
+            cpath = os.path.join(tmpd, "model.c")
             with open(cpath, "w") as fh:
                 fh.write(src)
             tmp_so = os.path.join(tmpd, "out.so")
             subprocess.run(["gcc", "-fPIC", "-shared", "-O1", cpath, "-o", tmp_so, "-lm"],
                            check=True, capture_output=True, timeout=300)
-            shutil.move(tmp_so, str(so) + ".tmp")
-            os.replace(str(so) + ".tmp", so)
-        shutil.rmtree(tmpd, ignore_errors=True)
+            fd, part = tempfile.mkstemp(prefix=so.name, suffix=".part", dir=so.parent)
+            os.close(fd)
+            with open(tmp_so, "rb") as fi, open(part, "wb") as fo:
+                fo.write(fi.read())
+            os.replace(part, so)
+        return True
+    except Exception:  # noqa: BLE001 - any compiler trouble: stay on the VM
+        return False
+
+
+def _externals(funcs, so):
+    try:
         return {f.name(): ca.external(f.name(), str(so)) for f in funcs}
-    except Exception:  # noqa: BLE001 - any compiler trouble: fall back to the VM
+    except Exception:  # noqa: BLE001 - unloadable library: the VM
         return None
 
 
 class _NumericFns:
     """Zero-copy numeric calls (``Function.buffer``) of a model's residual+Jacobian and
-    report functions, compiled to C when a compiler is available (same graph)."""
+    report functions (same graph), compiled to C when a compiler is available.
+
+    A library cached in ``$JSNAKE_CACHE`` / ``~/.cache/jsnake`` is loaded at once; else
+    the functions run on CasADi's VM while gcc builds the library in a background thread
+    (~10-20 s per model on a 2-core machine; the calls switch over when it is ready), so
+    a fresh machine (CI) never waits for the compiler.  ``JSNAKE_JIT_WAIT=1`` compiles in
+    the foreground; ``JSNAKE_NO_JIT=1`` never compiles."""
 
     def __init__(self, model: ChainModel):
         import hashlib
+        import os
+        import threading
         tag = hashlib.sha256(repr((model.spec, model.n, model.k_contact, model.eps,
                                    model.k_limit, model.layout.size)).encode()
                              ).hexdigest()[:10]
-        comp = _compiled([model.residual_jac, model.report], tag)
-        self.compiled = comp is not None
-        rj = comp["residual_jac"] if comp else model.residual_jac
-        rep = comp["report"] if comp else model.report
+        self.model = model
         self.nz = model.nz
         self.np_ = model.layout.size
         self._z = np.zeros(self.nz)
         self._p = np.zeros(self.np_)
         self._r = np.zeros(self.nz)
+        self._pending = None
+        self.compiled = False
+        self._thread = None
+        funcs = [model.residual_jac, model.report]
+        js = _jit_source(funcs, tag)
+        comp = None
+        if js is not None:
+            src, so = js
+            if so.exists():
+                comp = _externals(funcs, so)
+            elif os.environ.get("JSNAKE_JIT_WAIT"):
+                comp = _externals(funcs, so) if _build_so(src, so) else None
+            else:
+                def work():
+                    if _build_so(src, so):
+                        self._pending = _externals(funcs, so)
+                self._thread = threading.Thread(target=work, name=f"jsnake-jit-{tag}",
+                                                daemon=True)
+                self._thread.start()
+        self._bind(comp)
+
+    def wait_compiled(self, timeout: float = 300.0) -> bool:
+        """Block until a background compilation has finished (benchmarks); True if the
+        compiled library is in use."""
+        if self._thread is not None:
+            self._thread.join(timeout)
+        self._swap()
+        return self.compiled
+
+    def _swap(self):
+        if self._pending is not None:
+            comp, self._pending = self._pending, None
+            self._bind(comp)
+
+    def _bind(self, comp):
+        model = self.model
+        self.compiled = comp is not None
+        rj = comp["residual_jac"] if comp else model.residual_jac
+        rep = comp["report"] if comp else model.report
         jsp = rj.sparsity_out(1)
         self._J = np.zeros(jsp.nnz())
         b, e = rj.buffer()
@@ -394,7 +458,7 @@ class _NumericFns:
         b.set_arg(1, memoryview(self._p))
         b.set_res(0, memoryview(self._r))
         b.set_res(1, memoryview(self._J))
-        self._rj = (b, e)
+        self._rj = (b, e, rj)
         self._rep_out = []
         b2, e2 = rep.buffer()
         b2.set_arg(0, memoryview(self._z))
@@ -405,16 +469,19 @@ class _NumericFns:
             self._rep_out.append((model.report_names[k], arr, sp.size1(), sp.size2(),
                                   sp.is_dense()))
             b2.set_res(k, memoryview(arr))
-        self._rep = (b2, e2)
-        self._rep_f = rep
+        self._rep = (b2, e2, rep)
 
     def resjac(self, z, p):
+        if self._pending is not None:
+            self._swap()
         self._z[:] = z
         self._p[:] = p
         self._rj[1]()
         return self._r.copy(), self._J.reshape(self.nz, self.nz, order="F").copy()
 
     def report(self, z, p) -> dict:
+        if self._pending is not None:
+            self._swap()
         self._z[:] = z
         self._p[:] = p
         self._rep[1]()

@@ -36,6 +36,12 @@ def get_model(spec, n: int, n_rims: int, params) -> ChainModel:
     return m
 
 
+def wait_compiled_models(timeout: float = 300.0) -> bool:
+    """Wait for the background C compilation of every cached model (benchmarks measure
+    compiled code); True if all of them use their compiled library."""
+    return all([m.wait_compiled(timeout) for m in list(_MODEL_CACHE.values())])
+
+
 @dataclass
 class FjmState:
     """Book-keeping of one FJM: jammed?, depth (slots from the entry), rest angles per

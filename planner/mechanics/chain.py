@@ -300,9 +300,10 @@ class ChainModel:
                 best = (z.copy(), nr)
         if best[1] < tol:
             return best
-        # 2) Levenberg-Marquardt from the best iterate (monotone, robust)
+        # 2) Levenberg-Marquardt from the best iterate (monotone in the 2-norm, robust)
         z, nr = best
         r, J = num.resjac(z, p)
+        n2 = float(r @ r)
         lam = 1e-6 * float(np.trace(J.T @ J)) / len(z) + 1e-30
         for _ in range(max_iter):
             if nr < tol:
@@ -314,15 +315,16 @@ class ChainModel:
                 dz = np.linalg.solve(JtJ + lam * np.eye(len(z)), -g)
                 zt = z + dz
                 rt, Jt = num.resjac(zt, p)
-                nt = float(np.max(np.abs(rt)))
-                if np.isfinite(nt) and nt < nr:
+                nt2 = float(rt @ rt)
+                if np.isfinite(nt2) and nt2 < n2:
                     accepted = True
                     lam = max(lam * 0.1, 1e-30)
                     break
                 lam *= 10.0
             if not accepted:
                 break
-            z, r, J, nr = zt, rt, Jt, nt
+            z, r, J, n2 = zt, rt, Jt, nt2
+            nr = float(np.max(np.abs(r)))
         return z, nr
 
     def evaluate(self, z: np.ndarray, p: np.ndarray) -> dict:

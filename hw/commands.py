@@ -136,8 +136,12 @@ class AxisTable:
     tendon_polar_deg : polar angle alpha of the tendon outlets on the cap, deg.
     tendon_azimuths_deg : azimuth of tendon k's channel in the segment frame, deg.
     bend_limit_deg : the largest head-joint bend the tendons may command (15 deg).
-    steer_joints : number of (equally bent) free head joints the tendons steer
-        at once (1 on the prototype: "tendons are used solely to bend the tip").
+    steer_joints : the most (equally bent) free head joints the tendons may steer
+        at once (1 on the prototype: "tendons are used solely to bend the tip").  The
+        board divides the pulls since the last bend reference by the joints freed
+        since then (base advance / segment length), capped by this number
+        (:func:`steered_joints`, docs/protocol.md section 5).
+    segment_length_mm : pole-to-pole segment length L, mm (counts freed joints).
     """
 
     axes: tuple[AxisSpec, ...] = field(default_factory=_default_axes)
@@ -147,6 +151,7 @@ class AxisTable:
     tendon_azimuths_deg: tuple[float, ...] = (0.0, 90.0, 180.0, 270.0)
     bend_limit_deg: float = 15.0
     steer_joints: int = 1
+    segment_length_mm: float = 15.0
 
     def __post_init__(self):
         names = tuple(a.name for a in self.axes)
@@ -159,6 +164,8 @@ class AxisTable:
             raise ValueError("tendon_azimuths_deg needs one azimuth per tendon")
         if not 0 < self.bend_limit_deg <= 30 or self.steer_joints < 1:
             raise ValueError("bend_limit_deg must be in (0, 30] and steer_joints >= 1")
+        if not self.segment_length_mm > 0:
+            raise ValueError("segment_length_mm must be > 0")
 
     def __getitem__(self, name: str) -> AxisSpec:
         for a in self.axes:
@@ -173,7 +180,8 @@ class AxisTable:
                 "tendon_polar_deg": self.tendon_polar_deg,
                 "tendon_azimuths_deg": list(self.tendon_azimuths_deg),
                 "bend_limit_deg": self.bend_limit_deg,
-                "steer_joints": self.steer_joints}
+                "steer_joints": self.steer_joints,
+                "segment_length_mm": self.segment_length_mm}
 
     @classmethod
     def from_json(cls, obj: dict) -> AxisTable:
@@ -186,7 +194,8 @@ class AxisTable:
                        tendon_polar_deg=float(obj["tendon_polar_deg"]),
                        tendon_azimuths_deg=tuple(float(x) for x in obj["tendon_azimuths_deg"]),
                        bend_limit_deg=float(obj["bend_limit_deg"]),
-                       steer_joints=int(obj["steer_joints"]))
+                       steer_joints=int(obj["steer_joints"]),
+                       segment_length_mm=float(obj.get("segment_length_mm", 15.0)))
         except (KeyError, TypeError, ValueError) as exc:
             raise ScheduleError(f"axis table is malformed: {exc}", field="axis_table") from exc
 
@@ -232,131 +241,165 @@ def tendon_pulls_for_bend(bend_deg: float, direction_deg: float,
             for ax, az in zip(TENDON_AXES, table.tendon_azimuths_deg, strict=True)}
 
 
-def _golden_max(f, lo: float, hi: float, iters: int = 22) -> float:
-    """Max of a concave function on [lo, hi] by golden-section search."""
-    if hi <= lo:
-        return f(lo)
-    g = (math.sqrt(5) - 1) / 2
-    a, b = lo, hi
-    c, d = b - g * (b - a), a + g * (b - a)
-    fc, fd = f(c), f(d)
-    for _ in range(iters):
-        if fc < fd:
-            a, c, fc = c, d, fd
-            d = a + g * (b - a)
-            fd = f(d)
-        else:
-            b, d, fd = d, c, fc
-            c = b - g * (b - a)
-            fc = f(c)
-    return max(fc, fd, f(lo), f(hi))
+def _min_bend_norm(cons: list[tuple[float, float, float]], sa: float, ca: float) -> float:
+    """Exact min |v| over {v : g_k(v) >= Q_k for every (ux, uy, Q_k) in ``cons``}, where
+    g_k(v) = sin(alpha) u_k.v - cos(alpha)(1 - sqrt(1 - |v|^2)) (eq. 1 per 2r, concave);
+    ``inf`` if the set is empty.  v = sin(theta/2)(cos gamma, sin gamma).
 
-
-def tendon_bend_margin_mm(pulls_mm: dict[str, float], table: AxisTable = PROTOTYPE_AXES,
-                          limit_deg: float | None = None, iters: int = 22) -> float:
-    """How far (mm of tendon pull) the commanded pulls are inside the bend limit.
-
-    The head joint bends until every *pulled* tendon (pull > 0) is taut; with
-    rolling caps a tendon at dgamma shortens by
-    f_k(v) = 2r(sin(alpha) u_k.v - cos(alpha)(1 - sqrt(1 - |v|^2))) per joint, where
-    v = sin(theta/2)(cos gamma, sin gamma) (eq. 1 in closed form, concave in v).
-    The pulls are reachable with a bend <= limit iff max over |v| <= sin(limit/2)
-    of min_k (f_k(v) - pull_k / joints) >= 0; this returns that max (mm per
-    joint): >= 0 is safe, < 0 means the pulls need a bend beyond the limit
-    (or are physically impossible).  Paid-out tendons (pull <= 0) only slacken.
+    The set is convex, so its min-norm point has one or two active constraints (KKT in
+    2D): candidates are the origin, each tendon's own min-norm point (on its axis:
+    theta/2 = alpha - acos(Q + cos alpha)), and the intersections of two boundaries
+    (all g_k share the nonlinear term, so g_i = Q_i, g_j = Q_j meet on the line
+    sin(alpha)(u_i - u_j).v = Q_i - Q_j: a quadratic).  Closed form, no search.
     """
-    lim = table.bend_limit_deg if limit_deg is None else limit_deg
-    m = table.steer_joints
-    r, a = table.cap_radius_mm, math.radians(table.tendon_polar_deg)
-    sa, ca = math.sin(a), math.cos(a)
-    pos = []
+    def g(ux, uy, x, y):
+        ss = x * x + y * y
+        return sa * (ux * x + uy * y) - ca * (1.0 - math.sqrt(max(0.0, 1.0 - ss)))
+
+    def ok(x, y):
+        return x * x + y * y <= 1.0 + 1e-15 and all(
+            g(ux, uy, x, y) >= q - 1e-13 for ux, uy, q in cons)
+
+    cands: list[tuple[float, float]] = [(0.0, 0.0)]
+    for ux, uy, q in cons:
+        c = q + ca
+        if q > 0 and c <= 1.0 + 1e-15:
+            h = math.asin(sa) - math.acos(min(1.0, c))          # alpha - acos(Q + cos alpha)
+            cands.append((math.sin(h) * ux, math.sin(h) * uy))
+    for i in range(len(cons)):
+        for j in range(i + 1, len(cons)):
+            (uix, uiy, qi), (ujx, ujy, qj) = cons[i], cons[j]
+            nx, ny = uix - ujx, uiy - ujy
+            nn = nx * nx + ny * ny
+            if nn < 1e-24:
+                continue
+            k0 = (qi - qj) / (sa * nn)
+            x0, y0 = k0 * nx, k0 * ny
+            ex, ey = -ny / math.sqrt(nn), nx / math.sqrt(nn)
+            r0 = qi + ca - sa * (uix * x0 + uiy * y0)           # R(t) = r0 - b t
+            b = sa * (uix * ex + uiy * ey)
+            A = ca * ca + b * b
+            B = -2.0 * r0 * b
+            C = r0 * r0 - ca * ca * (1.0 - x0 * x0 - y0 * y0)
+            disc = B * B - 4 * A * C
+            if disc < 0:
+                if disc < -1e-18:
+                    continue
+                disc = 0.0
+            for t in ((-B - math.sqrt(disc)) / (2 * A), (-B + math.sqrt(disc)) / (2 * A)):
+                if r0 - b * t >= -1e-15:
+                    cands.append((x0 + t * ex, y0 + t * ey))
+    best = math.inf
+    for x, y in cands:
+        if ok(x, y):
+            best = min(best, math.hypot(x, y))
+    return best
+
+
+def _bend_constraints(pulls_mm: dict[str, float], table: AxisTable, joints: int,
+                      tol_mm: float, shift_mm: float = 0.0) -> list[tuple[float, float, float]]:
+    """(u_x, u_y, Q_k) per pulled tendon: Q_k = ((p_k - tol)/joints + shift) / (2r) for
+    the tendons with p_k > tol (the others are slack within ``tol``)."""
+    r = table.cap_radius_mm
+    out = []
     for ax, az in zip(TENDON_AXES, table.tendon_azimuths_deg, strict=True):
         p = float(pulls_mm.get(ax, 0.0))
-        if p > 0:
-            pos.append((math.cos(math.radians(az)), math.sin(math.radians(az)), p / m))
-    if not pos:
-        return math.inf
-    S = math.sin(0.5 * math.radians(lim))
-
-    def G(x, y):
-        ss = min(1.0, x * x + y * y)
-        base = -ca * (1 - math.sqrt(1 - ss))
-        return min(2 * r * (sa * (ux * x + uy * y) + base) - p for ux, uy, p in pos)
-
-    def H(x):
-        w = math.sqrt(max(0.0, S * S - x * x))
-        return _golden_max(lambda y: G(x, y), -w, w, iters)
-
-    return _golden_max(H, -S, S, iters)
-
-
-def _pull_tolerance_mm(table: AxisTable) -> float:
-    """Half a tendon micro-step per steered joint: targets are rounded to steps."""
-    return (0.5 / min(table[a].steps_per_mm for a in TENDON_AXES) + 1e-6) / table.steer_joints
-
-
-def _witness_margin_mm(pulls_mm: dict[str, float], table: AxisTable) -> float:
-    """Fast lower bound for :func:`tendon_bend_margin_mm`: fit the bend vector v to all
-    four pulls (they are linear in (v, cos(alpha)(cos(theta/2) - 1))) and evaluate the
-    pulled tendons' margins there; -inf if the fitted bend exceeds the limit."""
-    m = table.steer_joints
-    r, a = table.cap_radius_mm, math.radians(table.tendon_polar_deg)
-    sa, ca = math.sin(a), math.cos(a)
-    rows = []
-    for ax, az in zip(TENDON_AXES, table.tendon_azimuths_deg, strict=True):
-        rows.append((math.cos(math.radians(az)), math.sin(math.radians(az)),
-                     float(pulls_mm.get(ax, 0.0)) / m / (2 * r)))
-    # least squares for (X, Y, w) in q_k = sa (u_k . v) + w
-    A = [[0.0] * 3 for _ in range(3)]
-    b = [0.0] * 3
-    for ux, uy, q in rows:
-        vec = (sa * ux, sa * uy, 1.0)
-        for i in range(3):
-            b[i] += vec[i] * q
-            for j in range(3):
-                A[i][j] += vec[i] * vec[j]
-    det = (A[0][0] * (A[1][1] * A[2][2] - A[1][2] * A[2][1])
-           - A[0][1] * (A[1][0] * A[2][2] - A[1][2] * A[2][0])
-           + A[0][2] * (A[1][0] * A[2][1] - A[1][1] * A[2][0]))
-    if abs(det) < 1e-18:
-        return -math.inf
-
-    def solve(col):
-        M = [row[:] for row in A]
-        for i in range(3):
-            M[i][col] = b[i]
-        return (M[0][0] * (M[1][1] * M[2][2] - M[1][2] * M[2][1])
-                - M[0][1] * (M[1][0] * M[2][2] - M[1][2] * M[2][0])
-                + M[0][2] * (M[1][0] * M[2][1] - M[1][1] * M[2][0])) / det
-    x, y = solve(0), solve(1)
-    S = math.sin(0.5 * math.radians(table.bend_limit_deg))
-    if x * x + y * y > S * S:
-        return -math.inf
-    base = -ca * (1 - math.sqrt(1 - x * x - y * y))
-    out = math.inf
-    for ux, uy, q in rows:
-        if q > 0:
-            out = min(out, 2 * r * (sa * (ux * x + uy * y) + base - q))
+        if p > tol_mm:
+            out.append((math.cos(math.radians(az)), math.sin(math.radians(az)),
+                        ((p - tol_mm) / joints + shift_mm) / (2 * r)))
     return out
 
 
 def implied_bend_deg(pulls_mm: dict[str, float], table: AxisTable = PROTOTYPE_AXES,
-                     tol_mm: float = 1e-6) -> float:
-    """Smallest head-joint bend (deg) that makes every pulled tendon taut to within
-    ``tol_mm`` (bisection on :func:`tendon_bend_margin_mm`); ``inf`` if no bend up to
-    4 alpha can (the pulls contradict each other)."""
-    top = 4 * table.tendon_polar_deg
-    tol = -tol_mm
-    if tendon_bend_margin_mm(pulls_mm, table, top, iters=36) < tol:
+                     tol_mm: float = 1e-6, joints: int = 1) -> float:
+    """Smallest bend (deg) of ``joints`` equally bent free joints that makes every
+    pulled tendon taut: min theta such that some direction gamma has
+    f_k(theta, gamma) >= (p_k - tol_mm) / joints for every tendon with p_k > tol_mm
+    (eq. 1 closed form, docs/protocol.md section 5).  Exact (no search): the set of
+    bend vectors v = sin(theta/2)(cos gamma, sin gamma) meeting the pulls is convex, so
+    its min-norm point is found in closed form (:func:`_min_bend_norm`); the answer is
+    the smallest-magnitude bend even where eq. 1 is not monotone in theta (an off-axis
+    tendon shortens most at tan(theta/2) = tan(alpha) cos(dgamma)).  ``inf`` if the
+    pulls contradict each other (no bend can make them all taut).
+
+    pulls_mm : tendon axis -> pull in mm (> 0 shortens) over the ``joints`` joints.
+    """
+    a = math.radians(table.tendon_polar_deg)
+    d = _min_bend_norm(_bend_constraints(pulls_mm, table, max(1, int(joints)), tol_mm),
+                       math.sin(a), math.cos(a))
+    if not math.isfinite(d):
         return math.inf
-    lo, hi = 0.0, top
-    for _ in range(30):
+    return math.degrees(2 * math.asin(min(1.0, d)))
+
+
+def bend_allowed(pulls_mm: dict[str, float], table: AxisTable = PROTOTYPE_AXES,
+                 joints: int = 1, tol_mm: float = 0.0) -> bool:
+    """True iff the pulls (mm over ``joints`` joints) are reachable with every joint
+    bent at most ``table.bend_limit_deg``: exact min-norm bend of
+    :func:`implied_bend_deg` compared with sin(limit/2) to 1e-12 (relative)."""
+    a = math.radians(table.tendon_polar_deg)
+    d = _min_bend_norm(_bend_constraints(pulls_mm, table, max(1, int(joints)), tol_mm),
+                       math.sin(a), math.cos(a))
+    return d <= math.sin(0.5 * math.radians(table.bend_limit_deg)) * (1 + 1e-12)
+
+
+def tendon_bend_margin_mm(pulls_mm: dict[str, float], table: AxisTable = PROTOTYPE_AXES,
+                          limit_deg: float | None = None, iters: int = 60,
+                          joints: int = 1) -> float:
+    """How far (mm of pull per joint) the pulls are inside the bend limit: the largest
+    mu with max over |v| <= sin(limit/2) of min_k (f_k(v) - p_k/joints) >= mu, over the
+    pulled tendons (p_k > 0); >= 0 safe, < 0 needs a bend beyond the limit.  Bisection
+    on mu with the exact min-norm test, ``iters`` halvings of a 2r-wide bracket
+    (60: below 1e-12 mm).  ``inf`` if no tendon is pulled."""
+    lim = table.bend_limit_deg if limit_deg is None else limit_deg
+    r, a = table.cap_radius_mm, math.radians(table.tendon_polar_deg)
+    sa, ca = math.sin(a), math.cos(a)
+    S = math.sin(0.5 * math.radians(lim))
+    if not any(float(pulls_mm.get(ax, 0.0)) > 0 for ax in TENDON_AXES):
+        return math.inf
+    m = max(1, int(joints))
+
+    def fits(mu):
+        return _min_bend_norm(_bend_constraints(pulls_mm, table, m, 0.0, mu), sa, ca) <= S
+    lo, hi = -4 * r, 4 * r
+    if not fits(lo):
+        return -math.inf
+    for _ in range(iters):
         mid = 0.5 * (lo + hi)
-        if tendon_bend_margin_mm(pulls_mm, table, mid, iters=36) >= tol:
-            hi = mid
-        else:
+        if fits(mid):
             lo = mid
-    return hi
+        else:
+            hi = mid
+    return lo
+
+
+#: Numerical slack of the board's bend test on every relative pull, mm (on top of the
+#: micro-step rounding): docs/protocol.md section 5.
+BEND_TOL_MM = 1e-6
+
+
+def bend_tolerance_mm(table: AxisTable) -> float:
+    """Tolerance on a relative tendon pull, mm: one micro-step (the pull and its
+    reference are each rounded to steps) plus :data:`BEND_TOL_MM`."""
+    return 1.0 / min(table[a].steps_per_mm for a in TENDON_AXES) + BEND_TOL_MM
+
+
+def steered_joints(state: MachineState, base_steps: int, table: AxisTable) -> int:
+    """Head joints the tendons steer now: the base advance since the bend reference
+    (last re-referencing Jam or Home) in whole segments, at least 1 and at most
+    ``table.steer_joints`` (docs/protocol.md section 5)."""
+    spm = table["base"].steps_per_mm
+    adv_mm = (base_steps - state.base_ref) / spm
+    n = math.floor((adv_mm + 1.0 / spm) / table.segment_length_mm)   # one step of rounding
+    return max(1, min(table.steer_joints, n))
+
+
+def relative_pulls_mm(state: MachineState, targets: dict[str, int], table: AxisTable
+                      ) -> dict[str, float]:
+    """Tendon pulls (mm) of ``targets`` (axis -> steps; missing tendons stay) relative
+    to the bend reference ``state.tendon_ref``."""
+    return {a: (targets.get(a, state.positions[a]) - state.tendon_ref[a]) / table[a].steps_per_mm
+            for a in TENDON_AXES}
 
 
 # --------------------------------------------------------------------------
@@ -649,17 +692,57 @@ def schedule_from_json(obj: Any, where: str = "schedule") -> list[Command]:
 # --------------------------------------------------------------------------
 # Board state and interlocks (shared by the emulator and the planner's checks)
 # --------------------------------------------------------------------------
+@dataclass(frozen=True)
+class BendRef:
+    """A bend reference (docs/protocol.md sec. 5): the tendon positions ``tendons``
+    (steps, TENDON_AXES order) and base position ``base`` (steps) when a Jam fixed the
+    head shape; ``tip_mm`` the world tip (base + depth, mm) of the FJM that jammed;
+    ``anchors`` the jammed FJMs that reach that tip (within L/2) and so hold it;
+    ``prev`` the older reference to fall back to when no anchor is left (None: the
+    root, set by Home or boot, which needs no anchor)."""
+
+    tendons: tuple[int, ...] = (0,) * N_TENDONS
+    base: int = 0
+    tip_mm: float = 0.0
+    anchors: frozenset = frozenset()
+    prev: BendRef | None = None
+
+    def without(self, fjm: int) -> BendRef:
+        """The reference after FJM ``fjm`` is released: it leaves every anchor set;
+        references left without an anchor are dropped (the root stays)."""
+        if self.prev is None:
+            return self
+        prev = self.prev.without(fjm)
+        anchors = self.anchors - {fjm}
+        if not anchors:
+            return prev
+        return replace(self, anchors=anchors, prev=prev)
+
+
 @dataclass
 class MachineState:
-    """What the board knows: step positions, which FJMs are jammed, homed flag."""
+    """What the board knows: step positions, which FJMs are jammed, homed flag, and
+    the bend reference ``ref`` (:class:`BendRef`: the held head shape; later pulls
+    bend only the joints freed since, docs/protocol.md sec. 5)."""
 
     positions: dict[str, int] = field(default_factory=lambda: dict.fromkeys(AXES, 0))
     jammed: dict[int, bool] = field(default_factory=lambda: dict.fromkeys(
         range(1, N_FJMS + 1), False))
     homed: bool = True
+    ref: BendRef = field(default_factory=BendRef)
+
+    @property
+    def tendon_ref(self) -> dict[str, int]:
+        """Tendon positions (steps) of the current bend reference."""
+        return dict(zip(TENDON_AXES, self.ref.tendons, strict=True))
+
+    @property
+    def base_ref(self) -> int:
+        """Base position (steps) of the current bend reference."""
+        return self.ref.base
 
     def copy(self) -> MachineState:
-        return MachineState(dict(self.positions), dict(self.jammed), self.homed)
+        return MachineState(dict(self.positions), dict(self.jammed), self.homed, self.ref)
 
     def positions_mm(self, table: AxisTable) -> dict[str, float]:
         return {a: table[a].to_mm(s) for a, s in self.positions.items()}
@@ -732,22 +815,63 @@ def check_command(state: MachineState, cmd: Command, table: AxisTable = PROTOTYP
                               f"the world (base {dbase_mm:+.3f} mm, depth {dk_mm:+.3f} mm); "
                               "release it first or retract it with the base")
     if any(a in TENDON_AXES for a in tgt):
-        pulls = {a: table[a].to_mm(tgt.get(a, state.positions[a])) for a in TENDON_AXES}
-        tol = _pull_tolerance_mm(table)
-        if _witness_margin_mm(pulls, table) < -tol and \
-                tendon_bend_margin_mm(pulls, table) < -tol:
-            b = implied_bend_deg(pulls, table)
+        # pulls since the bend reference, shared by the joints freed since (sec. 5)
+        pulls = relative_pulls_mm(state, tgt, table)
+        n = steered_joints(state, tgt.get("base", state.positions["base"]), table)
+        tol = bend_tolerance_mm(table)
+        if not bend_allowed(pulls, table, n, tol):
+            b = implied_bend_deg(pulls, table, tol, n)
             shown = f"{b:.2f} deg" if math.isfinite(b) else "an impossible bend"
             return ("bend", f"tendon pulls {', '.join(f'{v:+.3f}' for v in pulls.values())} mm "
-                            f"need a head bend of {shown}, beyond the "
-                            f"{table.bend_limit_deg:g} deg limit")
+                            f"since the last jam need a bend of {shown} on the {n} steered "
+                            f"head joint(s), beyond the {table.bend_limit_deg:g} deg limit")
     return None
+
+
+def _tip_mm(state: MachineState, k: int, table: AxisTable) -> float:
+    """World tip of FJM k, mm: base + insertion depth."""
+    return (state.positions["base"] / table["base"].steps_per_mm
+            + state.positions[f"fjm{k}"] / table[f"fjm{k}"].steps_per_mm)
+
+
+def _next_ref(state: MachineState, cmd: Command, table: AxisTable) -> BendRef:
+    """The bend reference after ``cmd`` (docs/protocol.md sec. 5).
+
+    * Home: the root (tendons and base at 0).
+    * Jam of a released FJM k that is (one of) the most advanced FJMs (world tip within
+      L/2 of the largest) after the base advanced >= one segment since the reference:
+      a new reference at the current positions, anchored by k.  Without an advance
+      it re-references nothing (so Release-pull-Jam-Release-pull cannot stack bends
+      on one joint); if k reaches the reference's tip (within L/2) it anchors it.
+    * Release of FJM k: k leaves every anchor set; a reference left without anchors
+      is dropped and the older one applies again (the shape it held is free again).
+    """
+    ref = state.ref
+    if isinstance(cmd, Home):
+        return BendRef()
+    if isinstance(cmd, Release):
+        return ref.without(cmd.fjm) if state.jammed[cmd.fjm] else ref
+    if not isinstance(cmd, Jam) or state.jammed[cmd.fjm]:
+        return ref
+    k = cmd.fjm
+    spm = table["base"].steps_per_mm
+    half = 0.5 * table.segment_length_mm
+    tip = _tip_mm(state, k, table)
+    adv = (state.positions["base"] - ref.base) / spm
+    lead = max(_tip_mm(state, j, table) for j in range(1, N_FJMS + 1))
+    if adv + 1.0 / spm >= table.segment_length_mm and tip >= lead - half:
+        return BendRef(tuple(state.positions[a] for a in TENDON_AXES),
+                       state.positions["base"], tip, frozenset({k}), ref)
+    if ref.prev is not None and tip >= ref.tip_mm - half:
+        return replace(ref, anchors=ref.anchors | {k})
+    return ref
 
 
 def apply_command(state: MachineState, cmd: Command, table: AxisTable = PROTOTYPE_AXES
                   ) -> MachineState:
     """The state after ``cmd`` completes (no checks; see :func:`check_command`)."""
     s = state.copy()
+    s.ref = _next_ref(state, cmd, table)
     if isinstance(cmd, Jam):
         s.jammed[cmd.fjm] = True
     elif isinstance(cmd, Release):
@@ -810,8 +934,11 @@ def example_ftl_schedule(cycles: int = 3, bend_deg: float = 10.0, direction_deg:
     release FJM ``order[0]``; advance the base by ``step_mm`` while the jammed FJMs
     retract by the same amount (they stay put in the world, the released one rides
     along); steer the head with the tendons (``bend_deg`` towards ``direction_deg``);
-    jam the first FJM; relax the tendons; then for the other FJMs: release, extend
-    to ``depth_mm``, jam.
+    jam the first FJM; relax the pulled tendons to 0 mm (the paid-out ones stay: the
+    held head is bent, and pulling them back to 0 would strain it against the jammed
+    FJM, which the board's bend interlock refuses); then for the other FJMs: release,
+    extend to ``depth_mm``, jam.  A protocol demo: counted from the jam (the board's
+    bend reference, docs/protocol.md sec. 5) later cycles re-pull only the slack.
     """
     first, rest = order[0], order[1:]
     out: list[Command] = []
@@ -830,8 +957,8 @@ def example_ftl_schedule(cycles: int = 3, bend_deg: float = 10.0, direction_deg:
         t_pull = max(abs(p) for p in pulls.values()) / table["tendon1"].max_speed_mm_s * 1.05
         out.append(Move(dict(pulls), round(t_pull + 0.001, 3), cycle=c, note="steer the head"))
         out.append(Jam(first, cycle=c))
-        out.append(Move(dict.fromkeys(TENDON_AXES, 0.0), round(t_pull + 0.001, 3), cycle=c,
-                        note="relax the tendons"))
+        out.append(Move({a: min(p, 0.0) for a, p in pulls.items()}, round(t_pull + 0.001, 3),
+                        cycle=c, note="relax the pulled tendons"))
         for k in rest:
             out += [Release(k, cycle=c), FjmExtend(k, depth_mm, cycle=c), Jam(k, cycle=c)]
     return out

@@ -49,6 +49,7 @@ from .commands import (
     N_FJMS,
     PROTOTYPE_AXES,
     AxisTable,
+    BendRef,
     Command,
     Dwell,
     Home,
@@ -429,6 +430,8 @@ class Emulator:
         self._boot_t = now
         if cold:
             self._pos = dict.fromkeys(AXES, 0)
+            # bend reference (docs/protocol.md sec. 5); kept in backup SRAM on a reset
+            self._bend_ref = BendRef()
             self._run_id = 0
             self._last_done = 0
             self._retained = False
@@ -475,7 +478,7 @@ class Emulator:
     def _machine_state(self) -> MachineState:
         # for interlocks a switching FJM counts as jammed (conservative)
         jam = {k: self._jammed[k] or self._vac_target[k] for k in self._jammed}
-        return MachineState(dict(self._pos), jam, self._homed)
+        return MachineState(dict(self._pos), jam, self._homed, self._bend_ref)
 
     def _do_reset(self, now: float) -> None:
         self._freeze(now, "aborted")
@@ -924,6 +927,8 @@ class Emulator:
             self._stop(now, estop=True)
             self._fault = P.FAULT_CODES["interlock"]
             return
+        # Home, Jam and Release move the bend reference (docs/protocol.md sec. 5)
+        self._bend_ref = apply_command(st, cmd, self.table).ref
         scale = self.time_scale
         targets: dict[str, int] = {}
         vent_until = now

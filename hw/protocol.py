@@ -363,8 +363,9 @@ def encode_identify(ack_seq: int, ident: Identity) -> bytes:
                        round(t.vacuum_switch_s * 1000), round(ident.time_scale * 1e6),
                        round(t.cap_radius_mm * 1000), round(t.tendon_polar_deg * 1000),
                        round(t.bend_limit_deg * 1000))
-    body += struct.pack("<B4IB", t.steer_joints,
-                        *[round(a * 1000) for a in t.tendon_azimuths_deg], len(t.axes))
+    body += struct.pack("<B4IIB", t.steer_joints,
+                        *[round(a * 1000) for a in t.tendon_azimuths_deg],
+                        round(t.segment_length_mm * 1000), len(t.axes))
     for a in t.axes:
         body += struct.pack(_ID_AXIS, AXIS_ID[a.name], a.min_steps, a.max_steps,
                             round(a.max_speed_mm_s * a.steps_per_mm),
@@ -377,8 +378,8 @@ def decode_identify(body: bytes) -> tuple[int, Identity]:
         h = struct.unpack_from(_ID_HEAD, body, 0)
         p = struct.calcsize(_ID_HEAD)
         (ack_seq, proto, f1, f2, f3, boot, qd, wd, vac_ms, ts, cap_um, pol, bend) = h
-        steer, az1, az2, az3, az4, n = struct.unpack_from("<B4IB", body, p)
-        p += struct.calcsize("<B4IB")
+        steer, az1, az2, az3, az4, seg_um, n = struct.unpack_from("<B4IIB", body, p)
+        p += struct.calcsize("<B4IIB")
         axes = []
         for _ in range(n):
             aid, mn, mx, vmax, spm = struct.unpack_from(_ID_AXIS, body, p)
@@ -388,7 +389,8 @@ def decode_identify(body: bytes) -> tuple[int, Identity]:
         table = AxisTable(axes=tuple(axes), vacuum_switch_s=vac_ms / 1000.0,
                           cap_radius_mm=cap_um / 1000.0, tendon_polar_deg=pol / 1000.0,
                           tendon_azimuths_deg=(az1 / 1e3, az2 / 1e3, az3 / 1e3, az4 / 1e3),
-                          bend_limit_deg=bend / 1000.0, steer_joints=steer)
+                          bend_limit_deg=bend / 1000.0, steer_joints=steer,
+                          segment_length_mm=seg_um / 1000.0)
     except (struct.error, IndexError, ValueError) as exc:
         raise ProtocolError(f"malformed IDENTIFY reply: {exc}") from exc
     return ack_seq, Identity(proto, (f1, f2, f3), boot, qd, wd, ts / 1e6, table)

@@ -126,7 +126,9 @@ def cell_cost(row: dict) -> float:
         v = 0.0 if model is None else model
         return (math.log((v + 2.0) / (m + 2.0)) / math.log(1.25)) ** 2
     if cell == "NT":
-        return 0.0 if not model else (model / 10.0) ** 2
+        # a touch of 20 mN (about one standard deviation of Table II) counts like a
+        # numeric cell missed by a factor 1.25
+        return 0.0 if not model else (model / 20.0) ** 2
     return 0.0
 
 
@@ -226,7 +228,7 @@ def lambda_report(params, problems_dir=None) -> list[str]:
     from .problem import load_problem
     ideal = params.with_values(k_jammed=50.0, k_body=1e-4, steer_error=0.0,
                                fjm_friction_per_rad=0.0, fjm_offset_friction=0.0,
-                               k_tendon=1e6, mu_wall=0.0)
+                               k_tendon=1e9, mu_wall=0.0)
     lines = ["", "## Shape conservation: lambda_FTL after 4 segments (Sec. V-A, Fig. 3 D)", "",
              "| channel | model | ideal FTL body | paper range |", "|---|---|---|---|"]
     for name in ("c_gentle.toml", "s_sharp.toml", "spiral_sharp.toml"):
@@ -296,22 +298,37 @@ def render_markdown(rows, params, cost, extra_lines=()) -> str:
             n_nt_ok += bool(r["within_sd"])
     lines += ["", "## Reading the fit", "",
               "- The objective is the sum over the given cells of (ln((model+2)/(paper+2)) / "
-              "ln 1.25)^2 for numbers and (model / 10 mN)^2 for NT cells; NT = a segment "
-              "mean below 5 mN (assumed sensor floor).",
-              "- Structural misses (no parameter value fixes them): in the model a "
-              "straight-rest tendon-only body in the S channel leans on the walls at the two "
-              "bends and the exit, not in the straight lead-in (bottom ring) nor at the "
-              "inflection once the tip has passed the top, so the S-Sharp tendon-only bottom "
-              "cells (129-249 mN) and middle phase III (340 mN) come out NT; and the "
-              "tendon-only body pushes on the top ring as it leaves the last bend, where "
-              "Table II has NT (C-Gentle) or 45 mN (S-Sharp).  The paper's rig between its "
-              "rings is not documented (the fitted `paper_rig_clearance` widens the pathway "
-              "beyond the 20 mm rings); a rig where the rings are the only supports would "
-              "load them differently.",
-              "- The in-plane lever arms of the four FJM channels (+-2.8 mm) make the "
-              "friction couples depend on which FJM is extended, so ES1..ES4 differ more "
-              "than the paper's few percent where the offset friction above 10 deg is large "
-              "(S-Sharp)."]
+              "ln 1.25)^2 for numbers and (model / 20 mN)^2 for NT cells (M2: was 10 mN, "
+              "which let the NT cells outweigh the numeric ones: with the new model the fit "
+              "then sat at 1 / 20 cells within 1 sd and 5 / 20 within a factor 1.5); NT = "
+              "a segment mean below 5 mN (assumed sensor floor).",
+              "- Model changes since the previous fit (docs/mechanics.md, M2): the tendons "
+              "are anchored in the tip and length-controlled (one tension loads every "
+              "deployed joint, instead of M's head-angle servo with a fitted head-only "
+              "coupling of 0.001); one FJM "
+              "friction per joint passage, the same for the four channels (the side-"
+              "dependent one spread ES1..ES4 by 32-128 % on S-Sharp); `k_tendon` fitted, "
+              "`tendon_coupling` fixed at 1; `paper_rig_clearance` may now reach 15 mm "
+              "(a rig whose rings are the only supports).",
+              "- S-Sharp tendon-only bottom ring (129-249 mN): the ring sits at s = 15 mm, "
+              "the distal pole of the first segment, which pivots about the entry; it is "
+              "touched only if joint 0 turns by >= 9.5 deg (2.5 mm over 15 mm).  The pull of "
+              "the tip-anchored tendon does load joint 0, but the body ahead is wedged in "
+              "the S and takes the moment through the middle ring and the walls, so the "
+              "lead-in joints bend 3-7 deg and the bottom ring sees a few to ~20 mN.  The "
+              "paper does not give the distance from the actuator to its bottom ring; a "
+              "longer free lead-in (problem files, owner P) would let the levered body "
+              "reach it.",
+              "- Top ring (Table II: NT except S-Sharp tendon-only 45 mN): the model's body "
+              "leaves the last bend with a heading error (under-steer near 15 deg, where "
+              "the eq. (1) tendon lever r sin(alpha - theta/2) vanishes, plus the jammed "
+              "body's compliance under the tendon tension), so its straight head pokes the "
+              "top ring one segment before the end.",
+              "- The soft (vented) body's stiffness is tied to the jammed one by the fixed "
+              "3400 % ratio, so the fit trades the tendon-only cells (too low on the C "
+              "middle ring and S middle phase II, too high on S middle phase III, where "
+              "the rings carry the straightening body) against the FJM cells and the "
+              "NT cells."]
     lines += ["", "## Summary", "",
               f"- numeric cells within ±1 sd: {n_sd} / {n_num}",
               f"- numeric cells within a factor 1.5: {n_15} / {n_num}",

@@ -65,21 +65,62 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def _subparser(parser: argparse.ArgumentParser, name: str | None):
+    for action in parser._subparsers._group_actions if parser._subparsers else []:
+        if name in getattr(action, "choices", {}):
+            return action.choices[name]
+    return None
+
+
 def main(argv: list[str] | None = None) -> int:
+    """Run ``jsnake``; returns the exit code (0 ok, 2 bad input, 1 failure).
+
+    Every error ends as one ``jsnake CMD: error: ...`` paragraph on stderr: a
+    :class:`JSnakeError`'s message, an ``OSError`` on a named file (exit 2: the path is
+    the user's), and, as a last resort, any other exception (exit 1, with how to get
+    the traceback).  ``JSNAKE_DEBUG=1`` re-raises instead.
+    """
     parser = build_parser()
-    args = parser.parse_args(argv)
+    args, extra = parser.parse_known_args(argv)
+    if extra:  # name the subcommand whose flags were wrong, not the top-level usage
+        sub = _subparser(parser, getattr(args, "command", None)) or parser
+        sub.error(f"unrecognized arguments: {' '.join(extra)} (see 'jsnake "
+                  f"{(args.command + ' ') if getattr(args, 'command', None) else ''}--help')")
     if not getattr(args, "func", None):
         parser.print_help()
         return 2
+    debug = bool(os.environ.get("JSNAKE_DEBUG"))
+    head = f"jsnake {args.command}: error:"
     try:
         return int(args.func(args) or 0)
     except JSnakeError as exc:
-        if os.environ.get("JSNAKE_DEBUG"):
+        if debug:
             raise
-        print(f"jsnake {args.command}: error: {exc.message}", file=sys.stderr)
+        print(f"{head} {exc.message}", file=sys.stderr)
         return exc.exit_code
     except KeyboardInterrupt:
-        print(f"jsnake {args.command}: interrupted.", file=sys.stderr)
+        print(f"jsnake {args.command}: interrupted; outputs already written are complete, "
+              "nothing was half-written.", file=sys.stderr)
+        return 1
+    except OSError as exc:
+        if debug:
+            raise
+        name = exc.filename
+        if name is None:
+            print(f"{head} {exc.strerror or exc} (an operating-system error; rerun with "
+                  "JSNAKE_DEBUG=1 for the traceback).", file=sys.stderr)
+            return 1
+        other = f" -> '{exc.filename2}'" if exc.filename2 else ""
+        print(f"{head} cannot use '{name}'{other}: {exc.strerror or exc}. Check that the "
+              "path exists, is of the right kind (file or folder) and is writable, or "
+              "choose another path.", file=sys.stderr)
+        return 2
+    except Exception as exc:  # noqa: BLE001 - the last resort: one paragraph, no traceback
+        if debug:
+            raise
+        print(f"{head} internal error {type(exc).__name__}: {exc}. This is a bug in "
+              f"jsnake; rerun with JSNAKE_DEBUG=1 to see the traceback and report it.",
+              file=sys.stderr)
         return 1
 
 

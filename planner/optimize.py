@@ -536,10 +536,15 @@ class MechanicsForceModel(ForceModel):
         sp = ft.stage_peak
         self.K = int(sp.shape[0])
         self.n = n
-        self._fun = ca.Function("mech", [b, ft.parameters],
-                                [sp, ca.jacobian(sp, b), ft.mean, ca.gradient(ft.mean, b)])
+        # the values as one Function, differentiated through a call node: building the
+        # Jacobian this way takes ~0.07 s instead of ~0.17 s on the expression graph
+        # (measured, c_gentle), and evaluates slightly faster
         self._val = ca.Function("mech_val", [b, ft.parameters], [sp, ft.mean])
+        pv = ca.MX.sym("pv", ft.parameters.sparsity())
+        v = ca.vertcat(*self._val(b, pv))
+        self._jac = ca.Function("mech", [b, pv], [v, ca.jacobian(v, b)])
         self._assigned_at = None
+        self._tf_cache: dict = {}
         self.build_time_s = time.perf_counter() - t0
 
     def _assign(self, bends):
@@ -567,17 +572,29 @@ class MechanicsForceModel(ForceModel):
     def values(self, bends, partition, strategy):
         b = np.asarray(bends, float).ravel()
         pv = self._assign(b)
-        sp, J, m, g = (np.asarray(v) for v in self._fun(b, pv))
-        return np.concatenate([sp.ravel(), J.reshape(-1, order="F"), np.ravel(m), g.ravel(), b,
-                               [self.mu]])
+        v, Jv = (np.asarray(x) for x in self._jac(b, pv))
+        K = self.K
+        sp, m = v.ravel()[:K], v.ravel()[K:K + 1]
+        J, g = Jv[:K, :], Jv[K, :]
+        return np.concatenate([sp, J.reshape(-1, order="F"), m, g.ravel(), b, [self.mu]])
 
     #: proximal weight of the linearised model, mN/rad^2 (set by ChainNLP.solve)
     mu = 1e4
 
     def true_forces(self, bends):
+        """(stage peaks (K,) mN, mean mN) of the true force core at ``bends`` (memoised
+        on the exact bends: the trust-region loop asks for the same point repeatedly)."""
         b = np.asarray(bends, float).ravel()
+        key = b.tobytes()
+        hit = self._tf_cache.get(key)
+        if hit is not None:
+            return hit[0].copy(), hit[1]
         sp, m = self._val(b, self._assign(b))
-        return 1e3 * np.asarray(sp).ravel(), 1e3 * float(np.asarray(m).ravel()[0])
+        out = (1e3 * np.asarray(sp).ravel(), 1e3 * float(np.asarray(m).ravel()[0]))
+        if len(self._tf_cache) >= 256:
+            self._tf_cache.pop(next(iter(self._tf_cache)))
+        self._tf_cache[key] = out
+        return out[0].copy(), out[1]
 
 
 class ClearanceForceModel(ForceModel):
@@ -905,7 +922,7 @@ class ChainNLP:
         status = "not run"
         success = False
         delta = float(trust) if seq else None
-        merit = self._true_merit(x, P_reg, fpar) if seq else None
+        merit = None
         start_feasible = True
         if seq:
             fm.mu = self.mu0
@@ -915,6 +932,10 @@ class ChainNLP:
             g0 = np.asarray(self._eval(x=x, p=p)["g"]).ravel()
             start_feasible = not self._violations(x, g0, *self._bounds(partition, lb, ub),
                                                   skip=("epi",))
+            # the start's true merit only matters for a feasible start (an infeasible
+            # one accepts the first feasible solve): not evaluated otherwise (the true
+            # force costs 4-160 ms per evaluation)
+            merit = self._true_merit(x, P_reg, fpar) if start_feasible else float("nan")
         outer_done = 0
         for _outer in range(max_outer if seq else 1):
             outer_done += 1
@@ -1110,20 +1131,25 @@ def partition_neighbours(partition, max_len: int) -> list[tuple[int, ...]]:
 
 
 def local_partition_search(nlp: ChainNLP, best: SolveRecord, seen: dict, strategy: str,
-                           max_len: int, fparams=None, rounds: int = 2):
+                           max_len: int, fparams=None, rounds: int = 2, progress=None):
     """First-improvement local search over partitions from ``best``: merge, split and
     shift moves (:func:`partition_neighbours`), each a warm-started screening solve
     (one linearisation, ``fparams``).  ``seen`` maps partition -> SolveRecord and is
     updated.  Returns (best record, number of new solves)."""
     n_new = 0
-    for _ in range(max(0, int(rounds))):
+    for rnd in range(max(0, int(rounds))):
         improved = False
-        for q in partition_neighbours(best.partition, max_len):
+        todo = [q for q in partition_neighbours(best.partition, max_len) if q not in seen]
+        for i, q in enumerate(todo):
             if q in seen:
                 continue
             rec = nlp.solve(q, strategy, x0=best.x, max_outer=1, fparams=fparams)
             seen[q] = rec
             n_new += 1
+            if progress and (i < 10 or i == len(todo) - 1 or i % 50 == 0):
+                progress(f"optimise: local search round {rnd + 1}, candidate {i + 1}/"
+                         f"{len(todo)} {list(q)} {rec.status}: model peak "
+                         f"{rec.force_peak_mN:.1f} mN, {rec.solve_time_s * 1e3:.0f} ms")
             if rec.success and rec.total < best.total - 1e-9:
                 best = rec
                 improved = True
@@ -1328,9 +1354,9 @@ def optimize(problem, search_result=None, mode: str = "fjm", solver: str = "ipop
         records.append(rec)
         if rec.success:
             screened.append(rec)
-        if progress and (i < 3 or i == len(cands) - 1 or i % 50 == 0):
-            say(f"partition {i + 1}/{len(cands)} {rec.status}: {len(part)} cycles, peak "
-                f"{rec.force_peak_mN:.1f} mN, {rec.solve_time_s * 1e3:.0f} ms")
+        if progress and (i < 10 or i == len(cands) - 1 or i % 50 == 0):
+            say(f"optimise: candidate {i + 1}/{len(cands)} {list(part)} {rec.status}: "
+                f"model peak {rec.force_peak_mN:.1f} mN, {rec.solve_time_s * 1e3:.0f} ms")
     screened.sort(key=lambda r: r.total)
     best: SolveRecord | None = screened[0] if screened else None
     if local_rounds is None:      # 3D solves cost ~10x more and use the stand-in model
@@ -1338,7 +1364,7 @@ def optimize(problem, search_result=None, mode: str = "fjm", solver: str = "ipop
     if best is not None and local_rounds > 0 and partitions == "dp":
         seen = {r.partition: r for r in records}
         best, n_ls = local_partition_search(nlp, best, seen, first, kmax, fpar0,
-                                            rounds=local_rounds)
+                                            rounds=local_rounds, progress=progress)
         records.extend(r for r in seen.values() if r not in records)
         screened = sorted([r for r in seen.values() if r.success], key=lambda r: r.total)
         say(f"local search over partitions: {n_ls} more candidates, best "
@@ -1390,17 +1416,54 @@ def optimize(problem, search_result=None, mode: str = "fjm", solver: str = "ipop
                               chain_fk(problem, nlp.bends_of(last.x)).points, [], (), "",
                               mode, None, {}, {**solver_info, "status": last.status},
                               {**diag, "message": msg})
-    bends = nlp.bends_of(best.x)
-    # snap the equal-bend cycles exactly (the NLP holds them to 1e-9)
-    bends = nlp.project(bends, best.partition)
-    check = verify_plan(problem, bends)
-    if check["violations"]:
+    # the independent check (numpy FK + geometry) decides: the best candidate that passes
+    # it is the result; candidates that fail are listed (never returned as the plan)
+    ordered = [best] + sorted((r for r in records if r.success and r is not best),
+                              key=lambda r: r.total)
+    rejected: list[dict] = []
+    chosen = None
+    seen_b: list = []
+    for rec in ordered:
+        # snap the equal-bend cycles exactly (the NLP holds them to 1e-9)
+        b_ = nlp.project(nlp.bends_of(rec.x), rec.partition)
+        if any(p_ == rec.partition and np.allclose(b_, q_, atol=1e-9) for p_, q_ in seen_b):
+            continue
+        seen_b.append((rec.partition, b_))
+        chk = verify_plan(problem, b_)
+        if not chk["violations"]:
+            chosen = (rec, b_, chk)
+            break
+        rejected.append({"partition": list(rec.partition), "strategy": rec.strategy,
+                         "nlp_status": rec.status, "total": rec.total,
+                         "violations": list(chk["violations"]),
+                         "min_clearance_mm": 1e3 * chk["min_clearance_m"],
+                         "tip_error_mm": 1e3 * chk["tip_error_m"]})
+    solver_info["verification"] = {"checked": len(seen_b), "rejected": rejected}
+    if rejected:
+        say(f"independent check rejected {len(rejected)} NLP candidate(s): "
+            f"{rejected[0]['violations'][0]}"
+            + (f"; using the next-best verified candidate {list(chosen[0].partition)}"
+               if chosen else ""))
+    if chosen is None:
+        bends = nlp.project(nlp.bends_of(best.x), best.partition)
+        check = verify_plan(problem, bends)
         diag = {"status": "verification_failed", "violations": check["violations"],
-                "last_iterate_bends_deg": np.degrees(bends).tolist()}
-        msg = (f"the optimised plan for {problem.name} failed the independent check: "
-               f"{'; '.join(check['violations'])}.")
+                "rejected": rejected, "last_iterate_bends_deg": np.degrees(bends).tolist()}
+        msg = (f"the optimised plan for {problem.name} failed the independent check "
+               f"(all {len(rejected)} solved candidates): {'; '.join(check['violations'])}.")
         if raise_on_failure:
             raise SolveFailedError(msg, **diag)
+        th, g = split_bends(bends, problem.dim)
+        return OptimizeResult("verification_failed", th, g,
+                              bends.copy() if problem.dim == 2 else None,
+                              kin.to_bend_vector(th, g), check["points"], [], best.partition,
+                              "", mode, None, {}, {**solver_info, "status": best.status},
+                              {**diag, "message": msg, "min_clearance_m":
+                               check["min_clearance_m"], "tip_error_m": check["tip_error_m"],
+                               "max_bend_rad": check["max_bend_rad"]})
+    if chosen[0] is not best:
+        refined = [r for r in refined if r is not chosen[0]]
+    best, bends, check = chosen
     th, g = split_bends(bends, problem.dim)
     order = strategy_order(best.strategy, problem.robot.fjm_count) if mode == "fjm" else ()
     cycles = cycles_from_bends(bends, best.partition, problem.dim, order)
@@ -1412,7 +1475,7 @@ def optimize(problem, search_result=None, mode: str = "fjm", solver: str = "ipop
                         "solve_time_s": best.solve_time_s,
                         "total_time_s": time.perf_counter() - t_all})
     return OptimizeResult(
-        status="optimal" if not check["violations"] else "failed",
+        status="optimal",
         bends=th, directions=g, signed_bends=bends.copy() if problem.dim == 2 else None,
         bend_vectors=kin.to_bend_vector(th, g), points=check["points"], cycles=cycles,
         partition=best.partition, strategy=best.strategy if mode == "fjm" else "tdcr",
@@ -1427,27 +1490,205 @@ def optimize(problem, search_result=None, mode: str = "fjm", solver: str = "ipop
                       for r in refined if r is not best and r.partition != best.partition])
 
 
+#: memo of :func:`predict`: key -> (problem, Prediction); bounded (oldest dropped first)
+_PREDICT_CACHE: dict = {}
+_PREDICT_CACHE_SIZE = 64
+#: predict() calls and how many were answered from the memo (for the benchmark)
+PREDICT_STATS = {"calls": 0, "hits": 0, "simulations": 0, "time_s": 0.0}
+
+
+def _predict_key(problem, bends, directions, cycles, mode, strategy):
+    # a tendon-only execution has no FJMs: its FJM order and strategy are irrelevant
+    tdcr = mode == "tdcr"
+    cyc = tuple((int(c.segments), float(c.bend), float(c.direction),
+                 () if tdcr else tuple(c.fjm_order)) for c in cycles)
+    return (id(problem), np.asarray(bends, float).tobytes(),
+            np.asarray(directions, float).tobytes(), cyc, mode, None if tdcr else strategy)
+
+
+def _sim_job(problem, bends, directions, cycles, mode, strategy, record_rects):
+    """Worker body of :class:`SimPool` (runs in a forked process)."""
+    from . import mechanics
+    try:
+        return mechanics.simulate(problem, bends, directions, cycles, mode=mode,
+                                  strategy=strategy, record_rects=record_rects)
+    except BadInputError:
+        return None
+
+
+class SimPool:
+    """Independent :func:`predict` calls run in forked worker processes.
+
+    The discrete choices need several full simulations (shortlist, FJM orders, the
+    other mode) that do not depend on each other; on a multi-core machine they run in
+    parallel.  ``submit(...)`` (same arguments as :func:`predict`) queues a simulation;
+    :func:`predict` called later with the same inputs waits for it and memoises it.
+    ``workers`` defaults to ``JSNAKE_SIM_WORKERS`` or min(2, cpu count); with one worker
+    (or no ``fork`` start method) nothing is queued and :func:`predict` simulates in the
+    calling process.  A worker that fails is counted in ``PREDICT_STATS["pool_errors"]``
+    and its job re-run in the calling process.  The simulation is deterministic, so
+    the pool changes no number, only the wall clock.  Use as a context manager
+    (activates itself for :func:`predict`; terminates the workers on exit).
+    """
+
+    def __init__(self, workers: int | None = None):
+        import multiprocessing as mp
+        import os
+        if workers is None:
+            env = os.environ.get("JSNAKE_SIM_WORKERS", "")
+            workers = int(env) if env.strip().isdigit() else min(2, os.cpu_count() or 1)
+        self.workers = int(workers)
+        self.pool = None
+        self.pending: dict = {}
+        if self.workers > 1 and "fork" in mp.get_all_start_methods():
+            self.pool = mp.get_context("fork").Pool(self.workers)
+
+    def submit(self, problem, bends, directions, cycles, *, mode: str = "fjm",
+               strategy: str = "ES1", record_rects: bool = True) -> None:
+        if self.pool is None:
+            return
+        key = _predict_key(problem, bends, directions, cycles, mode, strategy)
+        if key in self.pending or any((key + (rr,)) in _PREDICT_CACHE
+                                      for rr in (True, bool(record_rects))):
+            return
+        args = (problem, np.asarray(bends, float), np.asarray(directions, float),
+                list(cycles), mode, strategy, bool(record_rects))
+        self.pending[key] = (problem, args, self.pool.apply_async(_sim_job, args))
+
+    def take(self, key, problem):
+        """(found, Prediction) of a queued job for ``key`` (waits for it)."""
+        item = self.pending.get(key)
+        if item is None or item[0] is not problem:
+            return False, None
+        del self.pending[key]
+        _p, args, job = item
+        t0 = time.perf_counter()
+        try:
+            pred = job.get()
+        except Exception:  # noqa: BLE001 - re-run here; counted, never hidden
+            PREDICT_STATS["pool_errors"] = PREDICT_STATS.get("pool_errors", 0) + 1
+            pred = _sim_job(*args)
+        PREDICT_STATS["pool_wait_s"] = PREDICT_STATS.get("pool_wait_s", 0.0) + (
+            time.perf_counter() - t0)
+        PREDICT_STATS["pool_jobs"] = PREDICT_STATS.get("pool_jobs", 0) + 1
+        _memo_put(key + (args[-1],), problem, pred)
+        return True, pred
+
+    def close(self) -> None:
+        global _ACTIVE_POOL
+        if self.pool is not None:
+            self.pool.terminate()
+            self.pool.join()
+            self.pool = None
+        self.pending.clear()
+        if _ACTIVE_POOL is self:
+            _ACTIVE_POOL = None
+
+    def __enter__(self):
+        global _ACTIVE_POOL
+        _ACTIVE_POOL = self
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
+        return False
+
+
+_ACTIVE_POOL: SimPool | None = None
+
+
+def prefetch(problem, bends, directions, cycles, *, mode: str = "fjm", strategy: str = "ES1",
+             record_rects: bool = True) -> None:
+    """Queue a :func:`predict` on the active :class:`SimPool` (no-op without one)."""
+    if _ACTIVE_POOL is not None:
+        _ACTIVE_POOL.submit(problem, bends, directions, cycles, mode=mode, strategy=strategy,
+                            record_rects=record_rects)
+
+
+def _memo_put(key, problem, pred) -> None:
+    while len(_PREDICT_CACHE) >= _PREDICT_CACHE_SIZE:
+        _PREDICT_CACHE.pop(next(iter(_PREDICT_CACHE)))
+    _PREDICT_CACHE[key] = (problem, pred)
+
+
 def predict(problem, bends, directions, cycles, *, mode: str = "fjm", strategy: str = "ES1",
             record_rects: bool = True):
     """The mechanics model's prediction of a plan (``planner.mechanics.simulate``), or
     None when the mechanics model cannot simulate this problem (e.g. 3D).
-    ``record_rects=False`` skips the lambda_FTL rasterisation (faster)."""
+
+    bends, directions : (n,) rad; cycles : list of Cycle.  ``record_rects=False`` skips
+    the lambda_FTL rasterisation (faster; ``metrics["lambda_ftl"]`` is then NaN).
+    Results are memoised per process on the exact inputs (same problem object, bends,
+    directions, cycles, mode, strategy): a repeated call returns the same Prediction,
+    and a call with ``record_rects=False`` is answered by a cached ``record_rects=True``
+    run.  The simulation is deterministic, so the memo changes no number.
+    """
+    PREDICT_STATS["calls"] += 1
+    key = _predict_key(problem, bends, directions, cycles, mode, strategy)
+    for rr in ((True,) if record_rects else (False, True)):
+        hit = _PREDICT_CACHE.get(key + (rr,))
+        if hit is not None and hit[0] is problem:
+            PREDICT_STATS["hits"] += 1
+            return hit[1]
+    if _ACTIVE_POOL is not None:
+        found, pred = _ACTIVE_POOL.take(key, problem)
+        if found:
+            return pred
     try:
         from . import mechanics
         sim = mechanics.simulate
     except (ImportError, AttributeError):
         return None
+    t0 = time.perf_counter()
     try:
-        return sim(problem, bends, directions, cycles, mode=mode, strategy=strategy,
+        pred = sim(problem, bends, directions, cycles, mode=mode, strategy=strategy,
                    record_rects=record_rects)
     except BadInputError:
+        pred = None
+    PREDICT_STATS["simulations"] += 1
+    PREDICT_STATS["time_s"] += time.perf_counter() - t0
+    _memo_put(key + (bool(record_rects),), problem, pred)
+    return pred
+
+
+def reference_candidate(problem, like=None):
+    """(partition, NLP-layout bends) of the naive plan (designed centre line, one segment
+    per cycle) when the problem has reference bends (of the shape of ``like``, if given)
+    that pass :func:`verify_plan`; else None."""
+    try:
+        ref = np.asarray(problem.reference_bends(), float)
+    except Exception:  # noqa: BLE001 - no reference bends
         return None
+    if like is not None and ref.shape != np.shape(like):
+        return None
+    if verify_plan(problem, ref)["violations"]:
+        return None
+    return tuple([1] * ref.shape[0]), ref
+
+
+def _candidate_job(problem, part, nb, mode: str, strategy: str):
+    """(bends, directions, cycles) of candidate ``nb`` with ``part`` and ``strategy``."""
+    th, g = split_bends(nb, problem.dim)
+    order = strategy_order(strategy, problem.robot.fjm_count) if mode == "fjm" else ()
+    return th, g, cycles_from_bends(nb, part, problem.dim, order)
+
+
+def prefetch_reference(problem, mode: str = "fjm", strategy: str = "ES1") -> None:
+    """Queue the naive plan's simulation (as :func:`choose_by_simulation` will ask for
+    it) on the active :class:`SimPool`, e.g. while the NLP is built and solved."""
+    if _ACTIVE_POOL is None or problem.dim != 2:
+        return
+    rc = reference_candidate(problem)
+    if rc is not None:
+        th, g, cyc = _candidate_job(problem, rc[0], rc[1], mode, strategy)
+        prefetch(problem, th, g, cyc, mode=mode, strategy=strategy)
 
 
 def choose_by_simulation(problem, result: OptimizeResult, strategies=None, *,
                          weights: Weights | None = None, progress=None,
-                         shortlist: int = 2, include_reference: bool = True
-                         ) -> OptimizeResult:
+                         shortlist: int = 2, include_reference: bool = True,
+                         companion: bool = False) -> OptimizeResult:
+
     """Make the discrete choices with the full mechanics simulation.
 
     The CasADi force core jams every FJM at the planned bends, so it can neither
@@ -1461,8 +1702,12 @@ def choose_by_simulation(problem, result: OptimizeResult, strategies=None, *,
     worse than it under the full model.  Returns ``result`` with the winning bends,
     cycles, ``strategy``
     and ``predicted`` (with lambda_FTL); ``solver["strategies"]`` and
-    ``solver["shortlist"]`` list the simulated candidates (mN, s).  Tendon-only
-    results and problems the simulator cannot model (3D) are returned unchanged.
+    ``solver["shortlist"]`` list the simulated candidates (mN, s).  Problems the
+    simulator cannot model (3D) are returned unchanged.  With an active
+    :class:`SimPool` the independent simulations run in parallel; ``companion`` also
+    queues the other mode's simulation of the winner (tendon-only for an FJM plan, ES1
+    for a tendon-only plan), so a later :func:`predict` of it is a memo hit.
+    Candidates that fail :func:`verify_plan` never compete (listed with "rejected").
     """
     w = weights or Weights()
     if result.status != "optimal":
@@ -1484,23 +1729,33 @@ def choose_by_simulation(problem, result: OptimizeResult, strategies=None, *,
         # the designed centre line, one segment per cycle (the naive plan) when it is a
         # valid plan for this problem: the choice is then never worse than it under
         # the full model (reported as source "reference" when it wins)
-        try:
-            ref = np.asarray(problem.reference_bends(), float)
-            nb0 = cands[0][1]
-            if ref.shape == np.shape(nb0) and not verify_plan(problem, ref)["violations"]:
-                cands.append((tuple([1] * ref.shape[0]), ref, "reference"))
-        except Exception:  # noqa: BLE001 - no reference: nothing to add
-            pass
+        rc = reference_candidate(problem, like=cands[0][1])
+        if rc is not None:
+            cands.append((rc[0], rc[1], "reference"))
     short = []
     best = None
     s0 = strategies[0]
-    for part, nb, source in cands:
+    checks = [verify_plan(problem, nb) for _p, nb, _s in cands]
+    if problem.dim == 2:
+        for (part, nb, _src), chk in zip(cands, checks, strict=True):
+            if not chk["violations"]:
+                th, g, cyc = _candidate_job(problem, part, nb, result.mode, s0)
+                prefetch(problem, th, g, cyc, mode=result.mode, strategy=s0)
+    for (part, nb, source), chk in zip(cands, checks, strict=True):
+        if chk["violations"]:
+            # a candidate that fails the independent check never competes
+            short.append({"partition": list(part), "source": source, "rejected":
+                          list(chk["violations"])})
+            if progress:
+                progress(f"candidate {source} {list(part)} rejected by the independent "
+                         f"check: {chk['violations'][0]}")
+            continue
         th, g = split_bends(nb, problem.dim)
         order = strategy_order(s0, nf) if fjm else ()
         cycles = cycles_from_bends(nb, part, problem.dim, order)
         t0 = time.perf_counter()
         pred = predict(problem, th, g, cycles, mode=result.mode, strategy=s0,
-                       record_rects=False)
+                       record_rects=True)
         if pred is None:
             return result
         sc, peak, mean, dur = score(pred, part)
@@ -1513,20 +1768,33 @@ def choose_by_simulation(problem, result: OptimizeResult, strategies=None, *,
         if best is None or sc < best[0] - 1e-9:
             best = (sc, part, nb, th, g, s0, cycles)
             chosen_source = source
+    if best is None:          # every competitor failed the check (optimize() checked its own)
+        return result
     table = []
+    _, part, nb, th, g, _s, _c = best
+    for s_ in strategies[1:] if fjm else []:
+        prefetch(problem, th, g, cycles_from_bends(nb, part, problem.dim,
+                                                   strategy_order(s_, nf)),
+                 mode="fjm", strategy=s_)
+    if companion:
+        if fjm:
+            prefetch(problem, th, g, _c, mode="tdcr")
+        else:
+            prefetch(problem, th, g, cycles_from_bends(nb, part, problem.dim,
+                                                       strategy_order("ES1", nf)),
+                     mode="fjm", strategy="ES1")
     if fjm:
-        _, part, nb, th, g, _s, _c = best
         for s_ in strategies:
             if s_ == s0:
                 row = next(r for r in short if r["partition"] == list(part)
-                           and r["source"] == chosen_source)
+                           and r["source"] == chosen_source and "rejected" not in r)
                 table.append({"strategy": s0, "peak_mN": row["peak_mN"],
                               "mean_mN": row["mean_mN"], "time_s": row["time_s"]})
                 continue
             order = strategy_order(s_, nf)
             cycles = cycles_from_bends(nb, part, problem.dim, order)
             t0 = time.perf_counter()
-            pred = predict(problem, th, g, cycles, mode="fjm", strategy=s_, record_rects=False)
+            pred = predict(problem, th, g, cycles, mode="fjm", strategy=s_, record_rects=True)
             sc, peak, mean, _dur = score(pred, part)
             table.append({"strategy": s_, "peak_mN": peak, "mean_mN": mean,
                           "time_s": time.perf_counter() - t0})
@@ -1544,6 +1812,10 @@ def choose_by_simulation(problem, result: OptimizeResult, strategies=None, *,
     obj = dict(result.objective)
     obj["duration_s"] = estimate_duration(problem.robot, part, mode=result.mode)
     check = verify_plan(problem, nb)
+    if check["violations"]:    # cannot happen (every competitor was checked): never hide it
+        raise SolveFailedError(f"the chosen plan for {problem.name} failed the independent "
+                               f"check: {'; '.join(check['violations'])}.",
+                               status="verification_failed", violations=check["violations"])
     return dataclasses.replace(
         result, bends=th, directions=g, signed_bends=nb.copy() if problem.dim == 2 else None,
         bend_vectors=kin.to_bend_vector(th, g), points=check["points"], cycles=cycles,
@@ -1557,3 +1829,47 @@ def choose_by_simulation(problem, result: OptimizeResult, strategies=None, *,
 
 #: Backwards-compatible name.
 choose_strategy = choose_by_simulation
+
+
+def search_path_result(problem, search_result, *, mode: str = "fjm", strategy: str = "ES1",
+                       reason: str = "", failure: dict | None = None) -> OptimizeResult:
+    """The verified search path as a plan, one segment per cycle (the explicit, reported
+    alternative when the optimisation fails; never chosen silently).
+
+    The search's bends are checked again by :func:`verify_plan`; a path that fails it
+    raises :class:`SolveFailedError` (status "verification_failed").  Returns an
+    :class:`OptimizeResult` with ``status = "search_path"``, ``partition`` (1,)*n,
+    ``strategy`` (or "tdcr"), ``predicted`` None (the caller simulates),
+    ``solver = {"name": "none", "status": "search_path", "reason": reason,
+    "optimize_failure": failure}`` and the check's diagnostics.
+    """
+    if mode not in ("fjm", "tdcr"):
+        raise BadInputError(f"--mode must be 'fjm' or 'tdcr', not {mode!r}.")
+    nb = warm_bends_from_search(problem, search_result)
+    check = verify_plan(problem, nb)
+    if check["violations"]:
+        raise SolveFailedError(
+            f"the search path of {problem.name} failed the independent check as well: "
+            f"{'; '.join(check['violations'])}; no plan was written.",
+            status="verification_failed", violations=check["violations"])
+    n = int(np.shape(nb)[0])
+    part = tuple([1] * n)
+    order = strategy_order(strategy, problem.robot.fjm_count) if mode == "fjm" else ()
+    cycles = cycles_from_bends(nb, part, problem.dim, order)
+    th, g = split_bends(nb, problem.dim)
+    dur = estimate_duration(problem.robot, part, mode=mode)
+    return OptimizeResult(
+        status="search_path", bends=th, directions=g,
+        signed_bends=np.asarray(nb, float).copy() if problem.dim == 2 else None,
+        bend_vectors=kin.to_bend_vector(th, g), points=check["points"], cycles=cycles,
+        partition=part, strategy=str(strategy).upper() if mode == "fjm" else "tdcr",
+        mode=mode, predicted=None,
+        objective={"force_peak_mN": float("nan"), "force_mean_mN": float("nan"),
+                   "duration_s": dur, "total": float("nan")},
+        solver={"name": "none", "status": "search_path", "force_model": "none",
+                "reason": reason, "optimize_failure": failure or {},
+                "build_time_s": 0.0, "n_solves": 0, "solve_time_total_s": 0.0,
+                "solve_time_s": 0.0},
+        diagnostics={"min_clearance_m": check["min_clearance_m"],
+                     "tip_error_m": check["tip_error_m"], "max_bend_rad": check["max_bend_rad"],
+                     "violations": []})

@@ -247,16 +247,22 @@ def plan_from_search(problem, result) -> dict:
 # "solver.optimize"; the optimised bends replace "path" (the search's path is kept
 # under "search_path").
 def plan_add_optimized(plan: dict, problem, result, *, schedule=None, duration_s=None,
-                       tendon_only=None) -> dict:
+                       tendon_only=None, fjm=None) -> dict:
     """Add an :class:`~planner.optimize.OptimizeResult` (and its compiled ``schedule``, a
     list of :mod:`hw.commands`) to ``plan`` in file units; returns ``plan``.
 
     ``path`` becomes the optimised chain (the search's path moves to ``search_path``),
     ``cycles`` lists per cycle ``segments`` (= joints advanced), ``bend_deg``,
     ``direction_deg`` and ``fjm_order``; ``predicted`` is the mechanics model's
-    prediction (DESIGN.md force shape, ``mode``, ``strategy``, ``metrics``) with the
-    tendon-only prediction of the same path under ``predicted.tendon_only``;
-    ``schedule`` the command list (mm, deg, s); ``execution`` its duration."""
+    prediction (DESIGN.md force shape, ``mode``, ``strategy``, ``metrics``) of the plan's
+    mode, with the other mode's prediction of the same path and cycles: the tendon-only
+    one under ``predicted.tendon_only`` (``tendon_only``, for an FJM plan) or the
+    FJM-assisted one under ``predicted.fjm`` (``fjm``, for a tendon-only plan), and
+    ``predicted.compare`` = {"fjm_peak_mN", "tendon_only_peak_mN", "fjm_mean_mN",
+    "tendon_only_mean_mN"} when both exist; ``schedule`` the command list (mm, deg, s);
+    ``execution`` its duration.  ``result.status`` "optimal" (path source "optimize") or
+    "search_path" (the verified search path; path source "search", and
+    ``solver.optimize.status`` says so with the failure that caused it)."""
     import numpy as np
 
     from . import geometry, units
@@ -283,7 +289,7 @@ def plan_add_optimized(plan: dict, problem, result, *, schedule=None, duration_s
         "clearances_mm": [round(float(v), 6) for v in units.m_to_mm(np.asarray(clr))],
         "length_mm": round(float(units.m_to_mm(length)), 6),
         "tip_error_mm": round(float(units.m_to_mm(result.diagnostics["tip_error_m"])), 6),
-        "source": "optimize",
+        "source": "search" if result.status == "search_path" else "optimize",
     }
     if result.signed_bends is not None:
         path["signed_bends_deg"] = [round(float(units.rad_to_deg(b)), 9)
@@ -301,15 +307,25 @@ def plan_add_optimized(plan: dict, problem, result, *, schedule=None, duration_s
         pred = {"status": "unavailable", "mode": result.mode, "strategy": result.strategy,
                 "forces_mN": None, "metrics": {},
                 "note": "the mechanics model cannot simulate this problem (it is planar)"}
-    pred["objective"] = {k: float(v) for k, v in result.objective.items()}
+    pred["objective"] = _finite({k: float(v) for k, v in result.objective.items()})
     pred["force_model"] = result.solver.get("force_model")
     if tendon_only is not None:
         pred["tendon_only"] = dict(tendon_only.to_json())
+    if fjm is not None:
+        pred["fjm"] = dict(fjm.to_json())
+    both = {"fjm": result.predicted if result.mode == "fjm" else fjm,
+            "tendon_only": result.predicted if result.mode == "tdcr" else tendon_only}
+    if all(v is not None for v in both.values()):
+        pred["compare"] = _finite({
+            f"{k}_{m}_mN": 1e3 * float(v.metrics[f"{m}_wall_force_n"])
+            for k, v in both.items() for m in ("peak", "mean")})
     plan["predicted"] = pred
     if schedule is not None:
         plan_add_schedule(plan, schedule, duration_s)
     sol = _finite({k: v for k, v in result.solver.items()})
     sol["partition"] = [int(k) for k in result.partition]
+    sol["result"] = result.status
+    sol["plan_source"] = path["source"]
     plan.setdefault("solver", {})["optimize"] = sol
     return plan
 

@@ -13,7 +13,10 @@ A plan's cycles become :mod:`hw.commands` in the order of the paper's cycle:
    set the head bend, the others are slack by :data:`TENDON_SLACK` but never
    excessively), and the carried FJM to its own channel length (its channel
    shortens or lengthens as the head bends);
-4. ``Jam`` the first FJM;
+4. one ``Move`` taking the slack of the non-steering tendons up again (every tendon
+   at its exact eq. (1) length of the steered shape), then ``Jam`` the first FJM:
+   the board re-references its bend check at this jam (docs/protocol.md sec. 5),
+   so the next cycle's pulls count from exact lengths, not from slack ones;
 5. for every other FJM in the cycle's order: ``Release``, ``FjmExtend`` to the
    depth of the head (its own channel length, eq. (1) at its azimuth), ``Jam``.
 
@@ -31,9 +34,11 @@ commands: per cycle, advance the base, then steer with the tendons.
 
 :func:`check_interlocks` runs on every schedule: the board's interlocks
 (:func:`hw.commands.check_schedule`: travel, speed, no motion of a jammed FJM in
-the world) on the robot's axis table (:func:`board_table`), plus the planner's
-bend rule: the tendon pulls of every steering move, relative to the cycle's
-start, must not need a head bend beyond 15 deg for the joints that cycle frees.
+the world, and the bend rule: the tendon pulls since the last re-referencing jam,
+shared by the joints freed since, need no bend beyond 15 deg) on the robot's axis
+table (:func:`board_table`) -- the same code the board runs -- plus the planner's
+payout rule (no tendon paid out further than a 15 deg bend of the freed joints
+needs, so the tendons hold the head).
 """
 
 from __future__ import annotations
@@ -100,9 +105,11 @@ def board_table(spec) -> hwc.AxisTable:
     """The board's axis table for robot ``spec``: the prototype's axes (speeds,
     resolutions) with the cap geometry of ``spec`` and travel ranges that cover
     this robot's chain (every joint at the 15 deg limit), never narrower than the
-    prototype's.  ``steer_joints`` is the whole body, so the board's absolute
-    bend check is the loose one (15 deg at every joint); the planner's per-cycle
-    bend rule is in :func:`check_interlocks`."""
+    prototype's.  ``segment_length_mm`` is the robot's L and ``steer_joints`` (the
+    cap on the joints one tendon command may steer) its segment count N: the board
+    divides the pulls since the last re-referencing jam by the joints the base
+    advanced since (docs/protocol.md sec. 5), so its bend check is the strict
+    per-cycle head rule."""
     base = hwc.PROTOTYPE_AXES
     N = spec.segment_count
     L_mm = units.m_to_mm(spec.segment_length)
@@ -131,7 +138,8 @@ def board_table(spec) -> hwc.AxisTable:
                    tendon_polar_deg=float(units.rad_to_deg(spec.tendon_polar)),
                    tendon_azimuths_deg=tuple(float(units.rad_to_deg(x)) % 360.0
                                              for x in spec.tendon_azimuths),
-                   bend_limit_deg=float(units.rad_to_deg(lim)), steer_joints=max(1, N))
+                   bend_limit_deg=float(units.rad_to_deg(lim)), steer_joints=max(1, N),
+                   segment_length_mm=float(L_mm))
 
 
 # --------------------------------------------------------------------------- geometry
@@ -241,6 +249,12 @@ def compile_schedule(problem_or_spec, bends, directions, cycles, *, mode: str = 
                                    f"{units.rad_to_deg(c.direction) % 360:.0f} deg"))
         pos.update(steer)
         if first is not None:
+            # take the slack up before the jam (the board's bend reference, sec. 5)
+            taut = {f"tendon{t + 1}": float(pulls[t]) for t in range(dt.shape[1])}
+            delta = {a: v - pos[a] for a, v in taut.items()}
+            sched.append(hwc.Move(taut, _move_time(delta, table), cycle=ci,
+                                  note="take up the tendon slack (exact lengths)"))
+            pos.update(taut)
             sched.append(hwc.Jam(first, cycle=ci, note=f"jam FJM {first}"))
         for f in order[1:]:
             sched.append(hwc.Release(f, cycle=ci, note=f"release FJM {f}"))
@@ -261,11 +275,12 @@ def check_interlocks(schedule, spec, *, table: hwc.AxisTable | None = None) -> l
 
     Checks (from the homed state, every FJM released): the board's rules via
     :func:`hw.commands.check_schedule` on :func:`board_table` (travel limits,
-    speed limits, no jammed FJM moving in the world, no absolute tendon pull
-    beyond a 15 deg bend at every joint), and the planner's bend rule: for every
-    move that changes tendons, the pulls relative to the cycle's start (the last
-    ``Jam`` before the cycle's base advance) must be reachable with the freed
-    joints (base advance / L) bent at most 15 deg.  Returns the machine states.
+    speed limits, no jammed FJM moving in the world, and the bend rule: the pulls
+    since the last re-referencing ``Jam`` must be reachable with the joints freed
+    since (base advance / L) bent at most 15 deg -- exactly what the board
+    checks), and the planner's payout rule: no tendon paid out, relative to that
+    reference, beyond what a 15 deg bend of the freed joints needs plus
+    :data:`TENDON_SLACK`.  Returns the machine states.
     """
     table = table or board_table(spec)
     try:
@@ -276,51 +291,28 @@ def check_interlocks(schedule, spec, *, table: hwc.AxisTable | None = None) -> l
                              index=d.get("index")) from exc
     except hwc.ScheduleError as exc:  # malformed command
         raise InterlockError(str(exc), reason="malformed") from exc
-    L = units.m_to_mm(spec.segment_length)
     limit = units.rad_to_deg(spec.bend_limit_max)
     slack = units.m_to_mm(TENDON_SLACK)
     max_payout_mm = units.m_to_mm(float(
         kin.passage_length(spec.bend_limit_max, math.pi, spec.tendon_polar, spec.cap_radius)
         - kin.passage_length(0.0, 0.0, spec.tendon_polar, spec.cap_radius)))
+    q = hwc.bend_tolerance_mm(table)
     prev = hwc.MachineState()
-    ref = {a: 0.0 for a in hwc.TENDON_AXES}       # geometric tendon pulls at the last jam
-    is_slack = dict.fromkeys(hwc.TENDON_AXES, False)
-    freed = 0.0
     for i, (cmd, st) in enumerate(zip(schedule, states, strict=True)):
-        before = prev.positions_mm(table)
-        after = st.positions_mm(table)
-        if isinstance(cmd, hwc.Home):
-            ref = {a: 0.0 for a in hwc.TENDON_AXES}
-            is_slack = dict.fromkeys(hwc.TENDON_AXES, False)
-            freed = 0.0
-        db = after["base"] - before["base"]
-        if db > 0:
-            freed += db / L
-        if any(abs(after[a] - before[a]) > 1e-12 for a in hwc.TENDON_AXES):
-            k = max(1, int(round(freed)))
-            rel = {a: after[a] - ref[a] for a in hwc.TENDON_AXES}
-            q = max(1.0 / table[a].steps_per_mm for a in hwc.TENDON_AXES)  # 2 roundings, mm
-            pulled = [units.mm_to_m(max(rel[a] - q, 0.0)) if rel[a] > 0 else 0.0
-                      for a in hwc.TENDON_AXES]
-            b = units.rad_to_deg(implied_head_bend(pulled, spec, k))
+        if any(st.positions[a] != prev.positions[a] for a in hwc.TENDON_AXES) and \
+                not isinstance(cmd, hwc.Home):
+            # the board's bend reference and steered joints (hw.commands, same code)
+            rel = hwc.relative_pulls_mm(prev, st.positions, table)
+            k = hwc.steered_joints(prev, st.positions["base"], table)
             pay = max(-rel[a] for a in hwc.TENDON_AXES)
             pay_max = k * max_payout_mm + slack + q
-            if not b <= limit + BEND_TOL_DEG or pay > pay_max + 1e-9:
-                shown = f"{b:.2f} deg" if math.isfinite(b) else "an impossible bend"
-                why = (f"needs a head bend of {shown}" if not b <= limit + BEND_TOL_DEG else
-                       f"pays a tendon out by {pay:.3f} mm, more than a {limit:g} deg bend "
-                       f"of the freed joints needs ({pay_max:.3f} mm incl. slack), so the "
-                       "head could bend further")
+            if pay > pay_max + 1e-9:
                 raise InterlockError(
-                    f"schedule[{i}] ({cmd.describe()}) {why} over {k} freed joint(s), beyond "
-                    f"the {limit:g} deg limit.  Fix the plan's bends (the optimiser never "
-                    "exceeds the limit).", reason="bend", index=i)
-            # tendons not pulled by this move were paid out by the planner's slack
-            is_slack = {a: rel[a] <= 1e-9 for a in hwc.TENDON_AXES}
-        if isinstance(cmd, hwc.Jam):
-            # a jam conserves the head: later pulls count from this shape
-            ref = {a: after[a] + (slack if is_slack[a] else 0.0) for a in hwc.TENDON_AXES}
-            freed = 0.0
+                    f"schedule[{i}] ({cmd.describe()}) pays a tendon out by {pay:.3f} mm, "
+                    f"more than a {limit:g} deg bend of the {k} freed joint(s) needs "
+                    f"({pay_max:.3f} mm incl. slack), so the head could bend further than "
+                    "the limit.  Fix the plan's bends (the optimiser never exceeds the limit).",
+                    reason="bend", index=i)
         prev = st
     return states
 

@@ -10,6 +10,7 @@ from hypothesis import strategies as st
 
 from hw.commands import (
     AXES,
+    BEND_TOL_MM,
     PROTOTYPE_AXES,
     AxisTable,
     Dwell,
@@ -20,6 +21,7 @@ from hw.commands import (
     Move,
     Release,
     TendonPull,
+    bend_allowed,
     check_command,
     check_schedule,
     command_from_json,
@@ -27,6 +29,7 @@ from hw.commands import (
     implied_bend_deg,
     schedule_from_json,
     schedule_to_json,
+    steered_joints,
     tendon_bend_margin_mm,
     tendon_passage_mm,
     tendon_pulls_for_bend,
@@ -240,3 +243,130 @@ def test_regression_sub_half_step_pull_rounds_to_zero_on_the_board():
     assert T["tendon2"].to_steps(0.001) == 0
     rounded = {a: T[a].to_mm(T[a].to_steps(v)) for a, v in pulls.items()}
     assert implied_bend_deg(rounded, T) == pytest.approx(11.7699, abs=1e-3)
+
+
+# ------------------------------------------------------------------ bend rule, per cycle
+T3 = AxisTable(steer_joints=3, segment_length_mm=15.0,
+               axes=tuple(a if a.kind != "tendon" else
+                          type(a)(a.name, -10.0, 10.0, a.max_speed_mm_s, a.steps_per_mm)
+                          for a in PROTOTYPE_AXES.axes))
+GAP = 2 * T.cap_radius_mm * (1 - math.cos(math.radians(7.5)))     # 0.786522 mm per joint
+
+
+def _run(cmds, table):
+    """check_command + apply_command over ``cmds``; the first refusal or None."""
+    from hw.commands import apply_command
+    s = MachineState()
+    for c in cmds:
+        bad = check_command(s, c, table)
+        if bad is not None:
+            return bad, s
+        s = apply_command(s, c, table)
+    return None, s
+
+
+def test_regression_steer_joints_12_let_one_head_joint_take_a_12_joint_pull():
+    """Bug: board_table set steer_joints = 12 and the board divided every absolute pull by
+    12, so 2.0 mm on tendon 1 after a one-segment advance (2.54x the 0.7865 mm a single
+    joint can take at 15 deg) was accepted (0.167 mm per joint).  Now the pulls since the
+    last re-referencing jam are shared only by the joints the base advanced since."""
+    start = [Home(), FjmExtend(1, 100.0), FjmExtend(2, 100.0), Jam(1), Jam(2), Release(1)]
+    adv1 = Move({"base": 15.0, "fjm2": 85.0}, 2.0)
+    bad, s = _run([*start, adv1, Move({"tendon1": 2.0}, 1.0)], T3)
+    assert bad is not None and bad[0] == "bend" and "1 steered head joint" in bad[1]
+    assert steered_joints(s, s.positions["base"], T3) == 1
+    # 0.78 mm (one joint at < 15 deg) is fine
+    assert _run([*start, adv1, Move({"tendon1": 0.78}, 1.0)], T3)[0] is None
+    # after a two-segment advance two joints share the pull: 2 x 0.78 ok, 2.0 refused
+    adv2 = Move({"base": 30.0, "fjm2": 70.0}, 3.0)
+    assert _run([*start, adv2, Move({"tendon1": 1.56}, 1.0)], T3)[0] is None
+    assert _run([*start, adv2, Move({"tendon1": 2.0}, 1.0)], T3)[0][0] == "bend"
+    # the cap: a 4-segment advance still counts as steer_joints = 3 joints
+    adv4 = Move({"base": 60.0, "fjm2": 40.0}, 6.0)
+    assert _run([*start, adv4, Move({"tendon1": 3 * 0.78}, 1.0)], T3)[0] is None
+    assert _run([*start, adv4, Move({"tendon1": 4 * 0.78}, 1.0)], T3)[0][0] == "bend"
+
+
+def test_bend_counts_from_the_last_jam_after_an_advance_and_cannot_be_stacked():
+    start = [Home(), FjmExtend(1, 100.0), FjmExtend(2, 100.0), Jam(1), Jam(2), Release(1),
+             Move({"base": 15.0, "fjm2": 85.0}, 2.0), Move({"tendon1": 0.78}, 1.0), Jam(1)]
+    bad, s = _run(start, T3)
+    assert bad is None and s.tendon_ref["tendon1"] == T3["tendon1"].to_steps(0.78)
+    assert s.base_ref == T3["base"].to_steps(15.0)
+    # next cycle: one more segment, another 0.78 mm on top of the held shape: ok
+    nxt = [Release(2), FjmExtend(2, 100.0), Jam(2), Release(1),
+           Move({"base": 30.0, "fjm2": 85.0}, 2.0)]
+    assert _run([*start, *nxt, Move({"tendon1": 1.56}, 1.0)], T3)[0] is None
+    assert _run([*start, *nxt, Move({"tendon1": 1.60}, 1.0)], T3)[0][0] == "bend"
+    # release-pull-jam-release-pull without an advance: the second jam does not
+    # re-reference, so the two pulls add up on the same head joint and are refused
+    stack = [Release(1), Move({"tendon1": 1.56}, 1.0)]
+    bad, _ = _run([*start, *stack], T3)
+    assert bad is not None and bad[0] == "bend"
+
+
+def test_regression_margin_undershoot_exact_15deg_accepted_15_01deg_refused():
+    """Bug report: the nested golden-section margin undershot (reported ~5e-4 mm) at
+    exactly 15 deg, so a legitimate 15 deg head bend could be refused.  The test is now
+    closed form (min-norm bend vector, no search) with a 1e-6 mm slack."""
+    for d in (0.0, 17.0, 45.0, 90.0, 133.0, 200.0, 270.0, 359.0):
+        p = tendon_pulls_for_bend(15.0, d, T, joints=1)
+        assert bend_allowed(p, T, 1, BEND_TOL_MM), d
+        assert tendon_bend_margin_mm(p, T) >= -1e-9, d
+        p3 = tendon_pulls_for_bend(15.0, d, T3, joints=3)
+        assert bend_allowed(p3, T3, 3, BEND_TOL_MM), d
+    # towards a tendon the margin is exactly 0 at 15 deg (the whole 0.786522 mm gap)
+    p = tendon_pulls_for_bend(15.0, 0.0, T)
+    assert p["tendon1"] == pytest.approx(GAP, abs=1e-12)
+    assert abs(tendon_bend_margin_mm(p, T)) < 1e-9
+    # on the board (rounded to 2.5 um steps, one step of slack): 315 steps accepted
+    assert check_command(MachineState(), TendonPull(1, 0.7875), T) is None
+    assert check_command(MachineState(), TendonPull(1, 0.79), T)[0] == "bend"   # 316 steps
+    # 15.01 deg: with alpha = 7.5 deg eq. 1 peaks at theta = 2 alpha = 15 deg, so its
+    # pulls are reachable at a smaller bend; with alpha = 10 deg (monotone to 20 deg)
+    # they are refused and 15 deg is accepted
+    T10 = AxisTable(tendon_polar_deg=10.0)
+    assert bend_allowed(tendon_pulls_for_bend(15.0, 0.0, T10), T10, 1, BEND_TOL_MM)
+    assert not bend_allowed(tendon_pulls_for_bend(15.01, 0.0, T10), T10, 1, BEND_TOL_MM)
+    assert implied_bend_deg(tendon_pulls_for_bend(15.01, 0.0, T10), T10) == \
+        pytest.approx(15.01, abs=1e-4)
+    assert not bend_allowed(tendon_pulls_for_bend(15.01, 90.0, T10), T10, 1, BEND_TOL_MM)
+    # (towards 30 deg tendon 2, 60 deg off, is past its eq. 1 peak at 10 deg: the same
+    # pulls are taut at a smaller bend, which is what the head does)
+    assert implied_bend_deg(tendon_pulls_for_bend(15.01, 30.0, T10), T10) < 15.0
+    assert implied_bend_deg(tendon_pulls_for_bend(15.01, 0.0, T), T) < 15.0
+
+
+def test_diagonal_pulls_past_the_eq1_peak_invert_to_the_smaller_bend():
+    """Eq. 1 is not monotone off-axis: towards 45 deg, tendons 1 and 2 (45 deg off)
+    shorten most at tan(theta/2) = tan(alpha) cos(45 deg), theta = 10.64 deg.  Pulls of
+    a 15 deg diagonal bend are therefore already taut at the smaller root theta' of
+    f(theta') = f(15 deg): the board reports that (the head stops there: safe), and
+    pulls beyond the peak's are impossible and refused."""
+    a = math.radians(7.5)
+    peak = 2 * math.degrees(math.atan(math.tan(a) * math.cos(math.radians(45))))
+    assert peak == pytest.approx(10.64, abs=0.01)
+    r = T.cap_radius_mm
+    R = math.hypot(math.cos(a), math.sin(a) * math.cos(math.radians(45)))
+    phi = math.atan2(math.sin(a) * math.cos(math.radians(45)), math.cos(a))
+    for bend in (12.0, 15.0, 18.0):
+        p = tendon_pulls_for_bend(bend, 45.0, T)
+        q = p["tendon1"] / (2 * r)
+        # on the diagonal 2r(R cos(h - phi) - cos a) = q: smaller root
+        want = 2 * math.degrees(phi - math.acos((q + math.cos(a)) / R))
+        got = implied_bend_deg(p, T, tol_mm=0.0)
+        assert got == pytest.approx(want, abs=1e-7) and got < peak
+        assert check_command(MachineState(), Move(p, 5.0), T) is None
+    top = tendon_pulls_for_bend(peak, 45.0, T)
+    over = {k: (v + 0.01 if v > 0 else v) for k, v in top.items()}
+    assert implied_bend_deg(over, T, tol_mm=0.0) == math.inf
+    bad = check_command(MachineState(), Move(over, 5.0), T)
+    assert bad is not None and bad[0] == "bend" and "impossible" in bad[1]
+
+
+def test_axis_table_with_segment_length_roundtrips_over_identify():
+    from hw import protocol as P
+    ident = P.Identity(1, (1, 0, 0), 5, 16, 500, 1.0, T3)
+    _, back = P.decode_identify(P.encode_identify(9, ident))
+    assert back.table.segment_length_mm == 15.0 and back.table.steer_joints == 3
+    assert AxisTable.from_json(T3.to_json()) == T3

@@ -62,19 +62,20 @@ def test_length_controlled_tendon_balances_the_joint_moment_of_eq1():
     p = _free_params(model, 1)
     r, a = SPEC.cap_radius, SPEC.tendon_polar
 
-    def l(q):
+    def passage(q):
         return 2 * r * (1 - math.cos(a - q / 2))
 
     K, kt, cmd = 0.01, 5e4, 10 * DEG
     p[sl["K"]][0] = K
     p[sl["tc"]][0] = 1.0
     p[sl["steer"]] = (1.0, 0.0)           # left tendon held, right loose
-    p[sl["pull"]] = (l(0.0) - l(cmd), 0.0)
+    p[sl["pull"]] = (passage(0.0) - passage(cmd), 0.0)
     p[sl["kt"]] = kt
     z, res = model.solve(np.zeros(model.nz), p)
     q, T = z[0], z[12]
     assert res < 1e-9
-    assert T == pytest.approx(kt * (l(q) - l(0.0) + p[sl["pull"]][0] - 0.5e-5), rel=1e-9)
+    stretch = passage(q) - passage(0.0) + p[sl["pull"]][0]
+    assert T == pytest.approx(kt * (stretch - 0.5e-5), rel=1e-9)
     assert z[13] == 0.0                   # the loose right tendon
     assert K * q == pytest.approx(T * r * math.sin(a - q / 2), rel=1e-6)
     assert 0.9 * cmd < q < cmd
@@ -249,7 +250,8 @@ def test_casadi_force_terms_gradient_matches_finite_differences():
         e = np.zeros(12)
         e[i] = h
         fd = (float(f(x + e, pv)) - float(f(x - e, pv))) / (2 * h)
-        assert grad[i] == pytest.approx(fd, rel=1e-4, abs=1e-5)
+        # rel 5e-4: the C1 contact penalty limits the central difference's accuracy
+        assert grad[i] == pytest.approx(fd, rel=5e-4, abs=1e-5)
 
 
 def test_fjm_friction_grows_with_bend_and_notably_above_10_deg():

@@ -214,6 +214,17 @@ def test_plan_file_round_trips(tmp_path):
     for key in ("cycles", "predicted", "schedule", "execution"):
         assert key in plan
     assert plan["predicted"]["mode"] == "fjm" and plan["strategy"] == "ES2"
+    # both modes' forces of the same path, in the DESIGN.md shape
+    tdcr = plan["predicted"]["tendon_only"]
+    assert tdcr["mode"] == "tdcr" and set(tdcr["forces_mN"]) == set(
+        plan["predicted"]["forces_mN"])
+    cmp_ = plan["predicted"]["compare"]
+    assert cmp_["fjm_peak_mN"] == pytest.approx(
+        1e3 * plan["predicted"]["metrics"]["peak_wall_force_n"])
+    assert cmp_["tendon_only_peak_mN"] == pytest.approx(
+        1e3 * tdcr["metrics"]["peak_wall_force_n"])
+    assert plan["solver"]["optimize"]["result"] == "optimal"
+    assert plan["path"]["source"] == "optimize"
     assert all(c["fjm_order"] == [2, 3, 4, 1] for c in plan["cycles"])
     joints = plan["path"]["joints"]
     assert sum(c["segments"] for c in plan["cycles"]) == len(joints)
@@ -236,6 +247,11 @@ def test_plan_tendon_only_mode_has_no_fjm_commands(tmp_path):
     assert code == 0
     plan = read_plan(out)
     assert plan["predicted"]["mode"] == "tdcr" and plan["mode"] == "tdcr"
+    fjm = plan["predicted"]["fjm"]                 # the FJM-assisted prediction too
+    assert fjm["mode"] == "fjm" and fjm["strategy"] == "ES1"
+    assert set(fjm["forces_mN"]) == set(plan["predicted"]["forces_mN"])
+    assert plan["predicted"]["compare"]["tendon_only_peak_mN"] == pytest.approx(
+        1e3 * plan["predicted"]["metrics"]["peak_wall_force_n"])
     assert not any(c["op"] in ("jam", "release", "fjm_extend") for c in plan["schedule"])
     assert all(c["fjm_order"] == [] for c in plan["cycles"])
 
@@ -327,3 +343,82 @@ def test_partition_neighbours_are_one_move_away():
     got = set(O.partition_neighbours((2, 2), 4))
     assert got == {(4,), (1, 1, 2), (2, 1, 1), (1, 3), (3, 1)}
     assert all(sum(q) == 4 and max(q) <= 3 for q in O.partition_neighbours((2, 2), 3))
+
+
+def test_regression_plan_failing_the_independent_check_is_never_returned():
+    """Bug: an optimised plan that failed the independent check (spiral_sharp, segment 7
+    clearance -1.17 mm) could be passed on as the plan.  Here the NLP is built for the
+    problem's 0.5 mm margin and the plan is checked against a 1.5 mm margin: the c_gentle
+    plans hug the walls closer than that, so every solved candidate must be rejected
+    with its violation named, and the result must carry no cycles (it cannot be
+    scheduled or written)."""
+    from planner.search import find_path
+
+    prob = problem("c_gentle")
+    sr = find_path(prob, seed=0)
+    wb = O.warm_bends_from_search(prob, sr)
+    nlp = O.ChainNLP(prob, len(wb), near_bends=wb)
+    tight = dataclasses.replace(prob, margin=1.5e-3)
+    res = O.optimize(tight, sr, nlp=nlp, simulate=False, raise_on_failure=False,
+                     strategy="ES1")
+    assert res.status == "verification_failed" and res.cycles == []
+    rej = res.solver["verification"]["rejected"]
+    assert rej and len(rej) == res.solver["verification"]["checked"]
+    for r in rej:
+        assert any("< margin 1.500 mm" in v for v in r["violations"]), r
+        assert r["min_clearance_mm"] < 1.5
+    # the same rejection, raised
+    with pytest.raises(SolveFailedError) as e:
+        O.optimize(tight, sr, nlp=nlp, simulate=False, strategy="ES1")
+    assert e.value.diagnostics["status"] == "verification_failed"
+    # the verified search path is the explicit alternative: it passes the same check
+    alt = O.search_path_result(tight, sr, reason="test")
+    assert alt.status == "search_path" and alt.partition == (1,) * len(wb)
+    assert alt.diagnostics["min_clearance_m"] >= 1.5e-3
+    assert O.verify_plan(tight, alt.signed_bends)["violations"] == []
+
+
+def test_search_path_result_refuses_a_path_that_fails_the_check():
+    from planner.search import find_path
+
+    prob = problem("c_gentle")
+    sr = find_path(prob, seed=0)
+    clr = O.verify_plan(prob, O.warm_bends_from_search(prob, sr))["min_clearance_m"]
+    too_tight = dataclasses.replace(prob, margin=clr + 1e-3)
+    with pytest.raises(SolveFailedError, match="search path of c_gentle failed"):
+        O.search_path_result(too_tight, sr)
+
+
+def test_choose_by_simulation_never_picks_a_candidate_that_fails_the_check():
+    """A shortlisted alternative whose chain misses the goal (every bend +4 deg) is
+    rejected before simulation; the chosen plan passes the independent check."""
+    prob = problem("c_gentle")
+    res = optimised("c_gentle")
+    bad = np.clip(res.signed_bends + 4 * DEG, -prob.bend_limit, prob.bend_limit)
+    assert O.verify_plan(prob, bad)["violations"]
+    res2 = dataclasses.replace(res, alternatives=[((1,) * len(bad), bad)])
+    out = O.choose_by_simulation(prob, res2, strategies=["ES1"], include_reference=False)
+    rej = [c for c in out.solver["shortlist"] if "rejected" in c]
+    assert len(rej) == 1 and rej[0]["partition"] == [1] * len(bad)
+    assert out.partition == res.partition
+    independent_check(prob, out)
+
+
+def test_predict_memo_returns_the_same_prediction_for_the_same_inputs():
+    prob = problem("s_gentle")
+    th, g, cyc, _ = O.naive_plan(prob)
+    a = O.predict(prob, th, g, cyc, mode="fjm", strategy="ES1")
+    calls = dict(O.PREDICT_STATS)
+    b = O.predict(prob, th.copy(), g.copy(), list(cyc), mode="fjm", strategy="ES1",
+                  record_rects=False)
+    assert b is a and O.PREDICT_STATS["hits"] == calls["hits"] + 1
+    assert O.PREDICT_STATS["simulations"] == calls["simulations"]
+    # a different input is simulated afresh and differs
+    c = O.predict(prob, th, g, cyc, mode="tdcr")
+    assert c is not a and c.mode == "tdcr"
+    # another problem object (same file) is never answered from the memo
+    d = O.predict(load_problem(ROOT / "problems" / "s_gentle.toml"), th, g, cyc,
+                  mode="fjm", strategy="ES1")
+    assert d is not a
+    assert d.metrics["peak_wall_force_n"] == pytest.approx(a.metrics["peak_wall_force_n"],
+                                                           rel=1e-12)

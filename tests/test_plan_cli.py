@@ -103,3 +103,48 @@ def test_same_seed_same_plan_across_processes(tmp_path):
         assert "nanobind" not in r.stderr            # no leaked OMPL objects at exit
         paths.append(json.loads(out.read_text())["path"])
     assert paths[0] == paths[1]
+
+
+def test_failed_optimisation_uses_the_search_path_explicitly(tmp_path, capsys):
+    """IPOPT limited to one iteration cannot solve any candidate: by default the plan is
+    the verified search path, and the summary, stderr and solver.optimize say so."""
+    out = tmp_path / "plan.json"
+    rc = main(["plan", str(ROOT / "problems" / "c_gentle.toml"), "-o", str(out),
+               "--solver-option", "ipopt.max_iter=1", "--strategy", "ES1"])
+    assert rc == 0
+    cap = capsys.readouterr()
+    assert "WARNING: this plan is the verified search path" in cap.out
+    assert "optimise FAILED" in cap.err and "VERIFIED SEARCH PATH" in cap.err
+    plan = read_plan(out)
+    opt = plan["solver"]["optimize"]
+    assert opt["status"] == "search_path" and opt["plan_source"] == "search"
+    assert "Maximum_Iterations_Exceeded" in opt["optimize_failure"]["message"]
+    assert plan["path"]["source"] == "search"
+    assert plan["path"]["joints"] == plan["search_path"]["joints"]
+    assert all(c["segments"] == 1 for c in plan["cycles"])
+    assert plan["predicted"]["tendon_only"]["mode"] == "tdcr"
+
+
+def test_failed_optimisation_with_fail_policy_writes_nothing(tmp_path, capsys):
+    out = tmp_path / "plan.json"
+    rc = main(["plan", str(ROOT / "problems" / "c_gentle.toml"), "-o", str(out),
+               "--solver-option", "ipopt.max_iter=1", "--on-optimize-failure", "fail"])
+    assert rc == 1
+    err = capsys.readouterr().err
+    assert "No plan was written (--on-optimize-failure fail)" in err
+    assert "Traceback" not in err
+    assert not out.exists() and os.listdir(tmp_path) == []
+
+
+def test_solver_options_parse_nested_keys_and_reject_bad_ones(tmp_path, capsys):
+    from planner.commands.plan import parse_solver_options
+    from planner.errors import BadInputError
+
+    assert parse_solver_options(["ipopt.max_iter=50", "ipopt.tol=1e-6", "expand=false",
+                                 "ipopt.linear_solver=mumps"]) == {
+        "ipopt": {"max_iter": 50, "tol": 1e-6, "linear_solver": "mumps"}, "expand": False}
+    with pytest.raises(BadInputError, match="expected KEY=VALUE"):
+        parse_solver_options(["max_iter"])
+    rc = main(["plan", str(ROOT / "problems" / "c_gentle.toml"), "-o",
+               str(tmp_path / "p.json"), "--solver-option", "oops"])
+    assert rc == 2 and not (tmp_path / "p.json").exists()

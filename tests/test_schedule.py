@@ -151,11 +151,12 @@ def test_cycle_command_order():
     sched = compile_schedule(SPEC, th, g, cycles)
     for ci, c in enumerate(cycles):
         ops = [type(x).__name__ for x in by_cycle(sched, ci)]
-        assert ops == (["Release", "Move", "Move", "Jam"]
+        # release, advance, steer, take up the slack, jam; then the other FJMs
+        assert ops == (["Release", "Move", "Move", "Move", "Jam"]
                        + ["Release", "FjmExtend", "Jam"] * (SPEC.fjm_count - 1))
         cmds = by_cycle(sched, ci)
-        assert cmds[0].fjm == c.fjm_order[0] and cmds[3].fjm == c.fjm_order[0]
-        assert [x.fjm for x in cmds[4::3]] == list(c.fjm_order[1:])
+        assert cmds[0].fjm == c.fjm_order[0] and cmds[4].fjm == c.fjm_order[0]
+        assert [x.fjm for x in cmds[5::3]] == list(c.fjm_order[1:])
 
 
 def test_jammed_fjms_retract_with_the_base_and_stay_put_in_the_world():
@@ -299,3 +300,93 @@ def test_implied_head_bend_of_a_diagonal_bend_is_at_most_the_bend():
     got = S.implied_head_bend(pulls, SPEC, joints=2)
     assert 0 < got <= 14 * DEG + 1e-12
     assert S.implied_head_bend(pulls * 3, SPEC, joints=2) == math.inf
+
+
+# --------------------------------------------------------------------------- board-side bend
+def _send(d, cid, cmd):
+    """One COMMAND over the pty, bypassing every host-side check: 'ack' or the NAK reason."""
+    from hw import protocol as P
+    pkt = d.request(P.COMMAND, P.encode_command_body(cid, 0, cmd, d.table))
+    if pkt.type == P.ACK:
+        return "ack"
+    assert pkt.type == P.NAK, pkt.type
+    return P.decode_nak(pkt.body)[1]
+
+
+def test_regression_board_table_steer_joints_12_board_accepted_2mm_pull_on_one_head_joint():
+    """Bug: board_table set steer_joints = 12, so the board divided the absolute pull by 12
+    and accepted 2.0 mm on tendon 1 after a one-segment advance (0.167 mm per joint, a
+    ~3 deg bend), although one free head joint can take at most 0.7865 mm (15 deg).  The
+    emulated board (real pty, host check bypassed) now refuses it with NAK 'bend', and
+    accepts the compiled steering move; the host check refuses it through the same code."""
+    from hw.driver import Driver
+    from hw.emulator import Emulator
+
+    th, g, cycles = cycles_for([(10 * DEG, 0.0), (10 * DEG, 0.0)], [1, 1])
+    sched = compile_schedule(SPEC, th, g, cycles)
+    i = next(i for i, c in enumerate(sched)
+             if isinstance(c, hwc.Move) and "tendon1" in c.axes)
+    steer = sched[i]
+    assert steer.cycle == 0 and steer.axes["tendon1"] < 0.79
+    bad = hwc.Move({**steer.axes, "tendon1": 2.0}, 1.0, cycle=0)
+    with pytest.raises(InterlockError) as e:
+        check_interlocks(sched[:i] + [bad] + sched[i + 1:], SPEC)
+    assert e.value.diagnostics["reason"] == "bend" and e.value.diagnostics["index"] == i
+    table = S.board_table(SPEC)
+    assert table.steer_joints == 12 and table["tendon1"].max_mm > 2.0   # travel allows it
+    with Emulator(time_scale=0.01, table=table) as emu:
+        d = Driver(emu.path)
+        d.open()
+        try:
+            d.begin_run(11, 1)
+            for cid, cmd in enumerate(sched[:i], start=1):
+                assert _send(d, cid, cmd) == "ack", (cid, cmd)
+            assert _send(d, i + 1, bad) == "bend"
+            assert _send(d, i + 1, steer) == "ack"
+            # two segments' pull on the next one-segment cycle is refused too
+            j = next(j for j, c in enumerate(sched) if j > i and isinstance(c, hwc.Move)
+                     and "tendon1" in c.axes and c.cycle == 1)
+            for cid in range(i + 2, j + 1):
+                r = _send(d, cid, sched[cid - 1])
+                while r == "busy":
+                    r = _send(d, cid, sched[cid - 1])
+                assert r == "ack", (cid, r)
+            twice = hwc.Move({**sched[j].axes, "tendon1": sched[j].axes["tendon1"] + 0.787},
+                             1.0, cycle=1)
+            r = _send(d, j + 1, twice)
+            while r == "busy":
+                r = _send(d, j + 1, twice)
+            assert r == "bend"
+        finally:
+            d.close()
+
+
+@settings(max_examples=30, deadline=None, derandomize=True)
+@given(st.lists(st.tuples(st.integers(1, 3), st.floats(0.0, 360.0)), min_size=2, max_size=4))
+def test_s_curves_at_exactly_15_deg_pass_the_board_bend_check(parts):
+    """Every cycle at the 15 deg limit in an arbitrary direction (S-curves: previously
+    slack tendons are pulled next cycle): the board's per-cycle check accepts them."""
+    bvecs = [(15 * DEG * math.cos(math.radians(d)), 15 * DEG * math.sin(math.radians(d)))
+             for _, d in parts]
+    th, g, cycles = cycles_for(bvecs, [k for k, _ in parts])
+    sched = compile_schedule(SPEC, th, g, cycles)      # runs check_interlocks
+    assert sum(isinstance(c, hwc.Jam) for c in sched) == 4 + 4 * len(parts)
+
+
+@settings(max_examples=60, deadline=None, derandomize=True)
+@given(st.lists(st.floats(-0.3, 0.8), min_size=4, max_size=4), st.integers(1, 3))
+def test_board_bend_inverse_matches_the_planners_independent_inverse(p, joints):
+    """hw.commands.implied_bend_deg (closed-form min-norm bend vector) against
+    planner.schedule.implied_head_bend (arc-intersection scan + bisection): same bend,
+    including past eq. 1's off-axis peak; both inf for contradictory pulls."""
+    table = S.board_table(SPEC)
+    pulls_mm = {f"tendon{k + 1}": joints * v for k, v in enumerate(p)}
+    a = hwc.implied_bend_deg(pulls_mm, table, tol_mm=0.0, joints=joints)
+    b = S.implied_head_bend([units.mm_to_m(joints * v) for v in p], SPEC, joints)
+    if math.isinf(a) or math.isinf(b):
+        # the scan's 1e-9 ratio slack can accept pulls a hair beyond the exact boundary
+        near = hwc.implied_bend_deg({k: v - 1e-6 * joints for k, v in pulls_mm.items()},
+                                    table, tol_mm=0.0, joints=joints)
+        assert math.isinf(a) == math.isinf(b) or math.isfinite(near), (p, a, b)
+        return
+    assert a == pytest.approx(units.rad_to_deg(b), abs=2e-3), (p, a, b)

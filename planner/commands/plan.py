@@ -135,11 +135,124 @@ def _optimize_arguments(p) -> None:
     p.add_argument("--solver", default="ipopt",
                    help="CasADi NLP solver by name (default ipopt; also feasiblesqpmethod, "
                         "sqpmethod)")
+    p.add_argument("--solver-option", action="append", default=[], metavar="KEY=VALUE",
+                   help="option for the NLP solver, e.g. ipopt.max_iter=50 (repeatable)")
     p.add_argument("--max-cycle-segments", type=int, default=4,
                    help="most segments one FTL cycle may advance (default 4)")
     p.add_argument("--partitions", choices=["dp", "single", "exhaustive"], default="dp",
                    help="cycle partitions tried: DP candidates (default), one segment per "
                         "cycle, or every composition (slow; for measurement)")
+    p.add_argument("--on-optimize-failure", choices=["search-path", "fail"],
+                   default="search-path",
+                   help="when no optimised plan passes the independent check: plan the "
+                        "verified search path, one segment per cycle, and say so in the "
+                        "summary and in solver.optimize (search-path, default), or exit 1 "
+                        "without writing a plan (fail)")
+
+
+def parse_solver_options(items) -> dict:
+    """``["ipopt.max_iter=50", "tol=1e-6"]`` -> ``{"ipopt": {"max_iter": 50}, "tol": 1e-6}``
+    (values parsed as int, float, true/false, else kept as strings)."""
+    out: dict = {}
+    for item in items or []:
+        if "=" not in item:
+            raise BadInputError(f"--solver-option {item!r}: expected KEY=VALUE, e.g. "
+                                "ipopt.max_iter=50.")
+        key, val = item.split("=", 1)
+        key = key.strip()
+        v: object = val.strip()
+        for conv in (int, float):
+            try:
+                v = conv(val)
+                break
+            except ValueError:
+                pass
+        if isinstance(v, str) and v.lower() in ("true", "false"):
+            v = v.lower() == "true"
+        parts = [k for k in key.split(".") if k]
+        if not parts:
+            raise BadInputError(f"--solver-option {item!r}: the key is empty.")
+        d = out
+        for k in parts[:-1]:
+            d = d.setdefault(k, {})
+            if not isinstance(d, dict):
+                raise BadInputError(f"--solver-option {item!r} conflicts with an earlier "
+                                    "option of the same name.")
+        d[parts[-1]] = v
+    return out
+
+
+def _peak_mN(pred) -> float:
+    return 1e3 * float(pred.metrics["peak_wall_force_n"])
+
+
+def _optimise_and_predict(ctx, O, strategy, opts, policy):
+    """The optimise stage's work (inside an active SimPool): returns
+    (result, FJM-assisted prediction, tendon-only prediction, t0 of the simulations)."""
+    from ..errors import SolveFailedError
+
+    a = ctx.args
+    progress(f"optimise: bends and cycles ({a.solver}, mode {a.mode})")
+    failure = None
+    try:
+        res = O.optimize(ctx.problem, ctx.search, mode=a.mode, solver=a.solver,
+                         strategy=strategy or "ES1", partitions=a.partitions,
+                         max_cycle_segments=a.max_cycle_segments, simulate=False,
+                         solver_options=opts or None, progress=progress,
+                         raise_on_failure=False)
+    except SolveFailedError as exc:       # e.g. the solver plugin raised
+        res = None
+        failure = {"status": exc.diagnostics.get("status", "failed"), "message": exc.message}
+    if res is not None and res.status != "optimal":
+        failure = {"status": res.status, "message": res.diagnostics.get("message", ""),
+                   "violations": list(res.diagnostics.get("violations") or []),
+                   "rejected": res.diagnostics.get("rejected", []),
+                   "solver_status": res.solver.get("status")}
+    t0 = time.perf_counter()
+    if failure is not None:
+        progress(f"optimise FAILED ({failure['status']}): {failure['message']}")
+        if policy == "fail":
+            raise SolveFailedError(
+                f"{a.file}: {failure['message'] or 'the optimisation failed'} No plan was "
+                "written (--on-optimize-failure fail); the default, search-path, plans the "
+                "verified search path instead.",
+                **{k: v for k, v in failure.items() if k != "message"})
+        res = O.search_path_result(ctx.problem, ctx.search, mode=a.mode,
+                                   strategy=strategy or "ES1",
+                                   reason="--on-optimize-failure search-path: the "
+                                          "optimisation failed (" + failure["status"] + ")",
+                                   failure=failure)
+        progress("optimise: using the VERIFIED SEARCH PATH instead (one segment per cycle, "
+                 f"strategy {res.strategy}); reported in solver.optimize")
+        ctx.summary.append(f"WARNING: optimisation failed ({failure['status']}): "
+                           f"{failure['message']}")
+        ctx.summary.append("WARNING: this plan is the verified search path, one segment per "
+                           "cycle (--on-optimize-failure search-path), not an optimised plan")
+    else:
+        # discrete choices by the full simulation (partition shortlist, FJM order)
+        progress("optimise: discrete choices by simulation (partition shortlist"
+                 + (", FJM order ES1..ES4)" if strategy is None and a.mode == "fjm" else ")"))
+        res = O.choose_by_simulation(ctx.problem, res, progress=progress, companion=True,
+                                     strategies=None if strategy is None else [strategy])
+    # the other mode on the same path and cycles, so the plan carries both predictions
+    order = O.strategy_order(strategy or "ES1", ctx.problem.robot.fjm_count)
+    fcyc = [O.Cycle(segments=c.segments, bend=c.bend, direction=c.direction,
+                    fjm_order=order) for c in res.cycles]
+    if res.predicted is None:       # the search path: both modes in parallel
+        O.prefetch(ctx.problem, res.bends, res.directions, res.cycles, mode="tdcr")
+        O.prefetch(ctx.problem, res.bends, res.directions, fcyc, mode="fjm",
+                   strategy=strategy or "ES1")
+        res.predicted = O.predict(ctx.problem, res.bends, res.directions, res.cycles,
+                                  mode=a.mode, strategy=res.strategy if a.mode == "fjm"
+                                  else "ES1")
+    if a.mode == "fjm":
+        other = O.predict(ctx.problem, res.bends, res.directions, res.cycles, mode="tdcr")
+        fjm_pred, tdcr_pred = res.predicted, other
+    else:
+        other = O.predict(ctx.problem, res.bends, res.directions, fcyc, mode="fjm",
+                          strategy=strategy or "ES1")
+        fjm_pred, tdcr_pred = other, res.predicted
+    return res, fjm_pred, tdcr_pred, t0
 
 
 def stage_optimize(ctx: PlanContext) -> None:
@@ -152,49 +265,56 @@ def stage_optimize(ctx: PlanContext) -> None:
         O.strategy_order(strategy, ctx.problem.robot.fjm_count)   # BadInputError if wrong
     if a.max_cycle_segments < 1:
         raise BadInputError(f"--max-cycle-segments must be >= 1, not {a.max_cycle_segments}.")
-    progress(f"optimising bends and cycles ({a.solver}, mode {a.mode})")
-    res = O.optimize(ctx.problem, ctx.search, mode=a.mode, solver=a.solver,
-                     strategy=strategy or "ES1", partitions=a.partitions,
-                     max_cycle_segments=a.max_cycle_segments, simulate=False,
-                     progress=progress)
-    t0 = time.perf_counter()
-    # discrete choices by the full simulation (partition shortlist, FJM order)
-    res = O.choose_by_simulation(ctx.problem, res, progress=progress,
-                                 strategies=None if strategy is None else [strategy])
-    if res.predicted is None:
-        res.predicted = O.predict(ctx.problem, res.bends, res.directions, res.cycles,
-                                  mode=a.mode, strategy=res.strategy if a.mode == "fjm"
-                                  else "ES1")
-    tdcr = None
-    if a.mode == "fjm":
-        tdcr = O.predict(ctx.problem, res.bends, res.directions, res.cycles, mode="tdcr")
+    opts = parse_solver_options(getattr(a, "solver_option", []))
+    policy = getattr(a, "on_optimize_failure", "search-path")
+    # the full simulations of the discrete choices run in forked workers (SimPool); the
+    # naive plan's simulation starts now, beside the NLP
+    with O.SimPool() as pool:
+        O.prefetch_reference(ctx.problem, a.mode, strategy or "ES1")
+        res, fjm_pred, tdcr_pred, t0 = _optimise_and_predict(ctx, O, strategy, opts, policy)
+        workers = pool.workers
     res.solver["simulate_time_s"] = time.perf_counter() - t0
+    res.solver["policy_on_failure"] = policy
+    res.solver["simulation_workers"] = workers
+    res.solver["simulations"] = {k: (round(v, 6) if isinstance(v, float) else v)
+                                 for k, v in O.PREDICT_STATS.items()}
     ctx.results["optimize"] = res
-    ctx.results["tendon_only"] = tdcr
-    plan_add_optimized(ctx.plan, ctx.problem, res, tendon_only=tdcr)
+    ctx.results["tendon_only"] = tdcr_pred
+    ctx.results["fjm"] = fjm_pred
+    plan_add_optimized(ctx.plan, ctx.problem, res, tendon_only=tdcr_pred if a.mode == "fjm"
+                       else None, fjm=fjm_pred if a.mode == "tdcr" else None)
     s = res.solver
-    ctx.summary.append(
-        f"optimise: {s['name']} {s['status']}, {len(res.cycles)} cycles "
-        f"{list(res.partition)}, strategy {res.strategy}; NLP build "
-        f"{s['build_time_s'] * 1e3:.0f} ms, {s['n_solves']} solves "
-        f"{s['solve_time_total_s'] * 1e3:.0f} ms (chosen solve "
-        f"{s['solve_time_s'] * 1e3:.0f} ms), simulation {s['simulate_time_s'] * 1e3:.0f} ms, "
-        f"force model {s['force_model']}")
+    if res.status == "optimal":
+        ctx.summary.append(
+            f"optimise: {s['name']} {s['status']}, {len(res.cycles)} cycles "
+            f"{list(res.partition)}, strategy {res.strategy} "
+            f"(source {s.get('chosen_source', 'nlp')}); NLP build "
+            f"{s['build_time_s'] * 1e3:.0f} ms, {s['n_solves']} solves "
+            f"{s['solve_time_total_s'] * 1e3:.0f} ms (chosen solve "
+            f"{s['solve_time_s'] * 1e3:.0f} ms), simulations {s['simulate_time_s'] * 1e3:.0f} "
+            f"ms, force model {s['force_model']}")
+        rej = (s.get("verification") or {}).get("rejected") or []
+        if rej:
+            ctx.summary.append(f"note: the independent check rejected {len(rej)} NLP "
+                               f"candidate(s) ({rej[0]['violations'][0]}); the plan is the "
+                               "best candidate that passed")
+    else:
+        ctx.summary.append(f"plan source: verified search path ({len(res.cycles)} cycles, "
+                           f"strategy {res.strategy}); simulations "
+                           f"{s['simulate_time_s'] * 1e3:.0f} ms")
     mb = units.rad_to_deg(float(res.bends.max()))
-    ctx.summary.append(f"optimised path: max bend {mb:.2f} deg, min clearance "
+    ctx.summary.append(f"planned path: max bend {mb:.2f} deg, min clearance "
                        f"{units.m_to_mm(res.diagnostics['min_clearance_m']):.2f} mm, tip error "
                        f"{units.m_to_mm(res.diagnostics['tip_error_m']):.2f} mm")
-    pred = res.predicted
-    if pred is not None:
-        line = (f"predicted peak wall force: {a.mode} "
-                f"{1e3 * pred.metrics['peak_wall_force_n']:.1f} mN")
-        if tdcr is not None:
-            line += f" vs tendon-only {1e3 * tdcr.metrics['peak_wall_force_n']:.1f} mN"
-        ctx.summary.append(line)
+    if fjm_pred is not None and tdcr_pred is not None:
+        f, t = _peak_mN(fjm_pred), _peak_mN(tdcr_pred)
+        ratio = f"{t / f:.1f}x" if f > 0 else "n/a"
+        ctx.summary.append(f"predicted peak wall force: FJM-assisted {f:.1f} mN vs tendon-only "
+                           f"{t:.1f} mN (tendon-only / FJM {ratio}; this plan: {a.mode})")
     else:
-        ctx.summary.append(f"predicted peak wall force: not available (the mechanics model is "
-                           f"planar); NLP objective {res.objective['force_peak_mN']:.1f} mN "
-                           f"({s['force_model']})")
+        obj = res.objective.get("force_peak_mN", float("nan"))
+        ctx.summary.append("predicted peak wall force: not available (the mechanics model is "
+                           f"planar); NLP objective {obj:.1f} mN ({s.get('force_model')})")
 
 
 def stage_schedule(ctx: PlanContext) -> None:
@@ -260,9 +380,14 @@ def run(args) -> int:
     ctx = PlanContext(args=args, output=out)
     stop = getattr(args, "stop_after", None)
     skipping = False
+    run_names = [s.name for s in STAGES]
+    if stop is not None:
+        run_names = run_names[:run_names.index(stop) + 1] + ["write"]
     for stage in STAGES:
         if skipping and stage.name != "write":
             continue
+        if stage.name not in ("load", "write"):
+            progress(f"stage {run_names.index(stage.name)}/{len(run_names) - 2}: {stage.name}")
         t0 = time.perf_counter()
         stage.run(ctx)
         ctx.timings[stage.name] = time.perf_counter() - t0

@@ -20,6 +20,7 @@ import numpy as np
 from ..errors import BadInputError, JSnakeError, PlanFileError
 
 OTHER_MODE = {"fjm": "tdcr", "tdcr": "fjm"}
+IMAGE_SUFFIXES = (".png", ".pdf", ".svg")
 
 
 def register(sub) -> None:
@@ -50,21 +51,29 @@ def register(sub) -> None:
 
 
 def load_plan(path) -> dict:
-    """Read and validate a plan file (``planner.planfile.read_plan``); PlanFileError if bad."""
+    """Read and validate a plan file (``planner.planfile.read_plan``); PlanFileError if bad.
+
+    Before that: the path must be a readable UTF-8 file (not a folder, not binary), and a
+    problem file given where a plan is expected is named as such; after it, a NaN or
+    infinite number anywhere in the plan is refused naming its field.
+    """
+    from ..fileio import check_input_file, non_finite_field
+    from ..planfile import read_plan
     path = Path(path)
-    if not path.is_file():
-        raise PlanFileError(f"plan file '{path}' does not exist (create one with "
-                            "'jsnake plan PROBLEM -o plan.json').", file=str(path))
-    try:
-        from ..planfile import read_plan
-    except ImportError:  # pragma: no cover - planfile is part of the package
-        read_plan = None
-    if read_plan is not None:
-        return read_plan(path)
-    try:
-        return json.loads(path.read_text())
-    except (OSError, ValueError) as exc:  # pragma: no cover
-        raise PlanFileError(f"plan file '{path}' is not valid JSON: {exc}.") from exc
+    make = "create one with 'jsnake plan PROBLEM.toml -o plan.json'"
+    check_input_file(path, "plan file", hint=f"A plan is the JSON that 'jsnake plan' writes; "
+                     f"{make}.", error=PlanFileError)
+    if path.suffix.lower() == ".toml" or "jsnake-problem/" in path.read_text("utf-8")[:4096]:
+        raise PlanFileError(f"'{path}' is a problem file, not a plan: plan it first with "
+                            f"'jsnake plan {path} -o plan.json', then pass plan.json.",
+                            file=str(path))
+    plan = read_plan(path)
+    bad = non_finite_field(plan)
+    if bad:
+        raise PlanFileError(f"{path}: field '{bad}' is NaN or infinite, expected a finite "
+                            "number; the file was edited or damaged: re-run 'jsnake plan'.",
+                            file=str(path), field=bad)
+    return plan
 
 
 def resolve_problem(plan: dict, plan_path, problem_path=None):
@@ -229,17 +238,21 @@ def make_preview(plan_path, output, *, animate=None, problem_path=None, compare=
 
 
 def run(args) -> int:
+    from ..fileio import check_output_file
+    plan = load_plan(args.plan)      # a bad plan file is named before the outputs
     out = args.output or str(Path(args.plan).with_suffix(".png"))
-    if Path(out).suffix.lower() not in (".png", ".pdf", ".svg"):
-        raise BadInputError(f"-o {out}: the image must end in .png, .pdf or .svg.")
-    if args.animate and Path(args.animate).suffix.lower() != ".gif":
-        raise BadInputError(f"--animate {args.animate}: the animation must end in .gif "
-                            "(Pillow writer; no ffmpeg needed).")
+    check_output_file(out, "-o", suffixes=IMAGE_SUFFIXES, what="image")
+    if args.animate:
+        check_output_file(args.animate, "--animate", suffixes=(".gif",),
+                          what="animation (Pillow writer; no ffmpeg needed)")
     if args.frames < 1:
         raise BadInputError(f"--frames {args.frames}: expected at least 1 frame.")
+    if not 10 <= args.dpi <= 1200:
+        raise BadInputError(f"--dpi {args.dpi}: expected a resolution from 10 to 1200 "
+                            "(default 110).")
     manifest, notes = make_preview(args.plan, out, animate=args.animate,
                                    problem_path=args.problem, compare=not args.no_compare,
-                                   dpi=args.dpi, frames=args.frames)
+                                   dpi=args.dpi, frames=args.frames, plan=plan)
     said = " ".join(notes)
     for n in notes + [m for m in manifest.notes
                       if not (m.endswith("prediction available") and "prediction" in said)]:

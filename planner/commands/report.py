@@ -61,10 +61,11 @@ def read_journal(path) -> JournalData:
     """Parse a ``jsnake-journal/1`` file (``hw.journal.read_records``) into JournalData."""
     from hw.errors import HwError
     from hw.journal import read_records
+
+    from ..fileio import check_input_file
     path = Path(path)
-    if not path.is_file():
-        raise BadInputError(f"journal '{path}' does not exist (write one with "
-                            "'jsnake execute PLAN --journal FILE' or 'jsnake run').")
+    check_input_file(path, "journal", hint="A journal is the JSONL file that 'jsnake execute "
+                     "PLAN --journal FILE' or 'jsnake run' writes.")
     try:
         recs = read_records(str(path))
     except HwError as exc:
@@ -313,9 +314,11 @@ def make_report(journal, output, *, plan_path=None, problem_path=None, plan=None
 
 
 def run(args) -> int:
+    from ..fileio import check_output_file
+    from .preview import IMAGE_SUFFIXES
+    read_journal(args.journal)          # a bad journal is named before the output path
     out = args.output or str(Path(args.journal).with_suffix(".png"))
-    if Path(out).suffix.lower() not in (".png", ".pdf", ".svg"):
-        raise BadInputError(f"-o {out}: the image must end in .png, .pdf or .svg.")
+    check_output_file(out, "-o", suffixes=IMAGE_SUFFIXES, what="image")
     manifest, measured, notes = make_report(args.journal, out, plan_path=args.plan,
                                             problem_path=args.problem)
     for n in notes:

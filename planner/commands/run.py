@@ -23,6 +23,7 @@ from __future__ import annotations
 import json
 import math
 import os
+import shutil
 import sys
 import time
 from dataclasses import dataclass, field
@@ -168,16 +169,14 @@ def make_plan(problem_path: Path, args) -> dict:
 
 
 def _write_json_atomic(path: Path, data: dict) -> None:
-    try:
-        from ..planfile import write_plan
-    except ImportError:  # pragma: no cover
-        write_plan = None
-    if write_plan is not None and data.get("format", "").startswith("jsnake-plan"):
+    """A plan through ``planner.planfile.write_plan`` (validated), anything else through
+    :func:`planner.fileio.atomic_write_json`."""
+    from ..fileio import atomic_write_json
+    from ..planfile import write_plan
+    if str(data.get("format", "")).startswith("jsnake-plan"):
         write_plan(path, data)
-        return
-    tmp = path.with_suffix(path.suffix + ".tmp")
-    tmp.write_text(json.dumps(data, indent=1))
-    os.replace(tmp, path)
+    else:
+        atomic_write_json(path, data, indent=1)
 
 
 # --------------------------------------------------------------------------- execute
@@ -337,11 +336,18 @@ def run_problem(path: Path, out_root: Path, args, prog: _Progress, head: str) ->
     from .preview import comparison_predictions, make_preview
     from .report import make_report
     oc = Outcome(problem=Path(path).stem)
+    stage = None
     try:
         problem = load_problem(path)
         oc.problem = problem.name
-        out = out_root / problem.name
-        out.mkdir(parents=True, exist_ok=True)
+        final = out_root / problem.name
+        if final.exists() and not final.is_dir():
+            raise BadInputError(f"-o {out_root}: '{final}' is a file, but problem "
+                                f"'{problem.name}' needs a folder there; move the file away "
+                                "or choose another -o folder.")
+        out = stage = out_root / f".{problem.name}.partial"
+        shutil.rmtree(stage, ignore_errors=True)
+        stage.mkdir(parents=True)
         t = time.perf_counter()
         prog.stage(head, "plan ...")
         plan = make_plan(Path(path), args)
@@ -369,7 +375,7 @@ def run_problem(path: Path, out_root: Path, args, prog: _Progress, head: str) ->
         if gif:
             oc.files["animation"] = str(gif)
         oc.times["preview_s"] = time.perf_counter() - t
-        prog.stage(head, f"preview -> {out / 'preview.png'} ({oc.times['preview_s']:.1f} s)")
+        prog.stage(head, f"preview -> {final / 'preview.png'} ({oc.times['preview_s']:.1f} s)")
 
         scale = _parse_scale(args.time_scale)
         if scale is None:
@@ -399,7 +405,10 @@ def run_problem(path: Path, out_root: Path, args, prog: _Progress, head: str) ->
         oc.measured_peak_mN = _peak(measured)
         oc.files["report"] = str(out / "report.png")
         oc.times["report_s"] = time.perf_counter() - t
-        prog.stage(head, f"report -> {out / 'report.png'}")
+        _swap_in(stage, final)
+        stage = None
+        oc.files = {k: str(final / Path(v).name) for k, v in oc.files.items()}
+        prog.stage(head, f"report -> {final / 'report.png'}")
     except JSnakeError as exc:
         oc.status, oc.error, oc.exit_code = "failed", exc.message, exc.exit_code
         if os.environ.get("JSNAKE_DEBUG"):
@@ -408,9 +417,37 @@ def run_problem(path: Path, out_root: Path, args, prog: _Progress, head: str) ->
         if os.environ.get("JSNAKE_DEBUG"):
             raise
         oc.status, oc.error, oc.exit_code = "failed", f"{type(exc).__name__}: {exc}", 1
+    if stage is not None:          # failed: keep the previous outputs, park the partial ones
+        kept = _park_partial(stage, out_root / f"{oc.problem}.failed")
+        if kept:
+            oc.error += f" (partial outputs of this attempt are in {kept}/; the previous " \
+                        f"outputs in {out_root / oc.problem}/, if any, are untouched)"
     if oc.status != "ok":
         prog.stage(head, f"FAILED: {oc.error}")
     return oc
+
+
+def _swap_in(stage: Path, final: Path) -> None:
+    """Replace folder ``final`` by the complete folder ``stage`` (renames in one folder)."""
+    old = final.with_name(f".{final.name}.old")
+    shutil.rmtree(old, ignore_errors=True)
+    if final.exists():
+        os.replace(final, old)
+    os.replace(stage, final)
+    shutil.rmtree(old, ignore_errors=True)
+
+
+def _park_partial(stage: Path, failed: Path) -> Path | None:
+    """Move a failed attempt's files to ``failed`` (replacing an older one); None if the
+    attempt wrote nothing (then nothing is left behind)."""
+    if not stage.exists():
+        return None
+    if not any(stage.iterdir()):
+        stage.rmdir()
+        return None
+    shutil.rmtree(failed, ignore_errors=True)
+    os.replace(stage, failed)
+    return failed
 
 
 def summary_table(outcomes: list[Outcome]) -> str:
@@ -429,14 +466,19 @@ def summary_table(outcomes: list[Outcome]) -> str:
 
 
 def run(args) -> int:
+    from ..fileio import check_input_file, check_output_dir
     _parse_scale(args.time_scale)
+    if not (math.isfinite(args.target_s) and args.target_s > 0):
+        raise BadInputError(f"--target-s {args.target_s:g}: expected a positive number of "
+                            "seconds (execution wall time per problem; default 4).")
     paths = [Path(p) for p in args.problems] or bundled_problems()
     if not paths:
-        raise BadInputError("no problem files given and none found under problems/.")
+        raise BadInputError("no problem files given and none found under problems/; pass "
+                            "problem files (e.g. problems/c_gentle.toml).")
     for p in paths:
-        if not p.is_file():
-            raise BadInputError(f"problem file '{p}' does not exist.")
-    out_root = Path(args.out_dir)
+        check_input_file(p, "problem file", text=False,
+                         hint="Problem files are TOML, e.g. problems/c_gentle.toml.")
+    out_root = check_output_dir(args.out_dir, "-o")
     prog = _Progress()
     outcomes = []
     for k, path in enumerate(paths, 1):

@@ -23,7 +23,8 @@ Energy (all terms SI; sources in docs/mechanics.md):
   from eq. 1): ``T_s = kt * sp(sum_i c_i (l_s(q_i) - l_s(0)) + pull_s)`` while it is
   held (``steer_s`` = 1; >= 0: a tendon cannot push), ``T_s = 0`` when it is loose;
   ``pull_s`` (m) is how far the motor has drawn it in, ``kt`` (N/m) the axial stiffness
-  of tendon and drive;
+  of tendon and drive, ``teps`` (m) the smoothing of the positive part (1e-5 m; the
+  optimiser's surrogate uses a wider one);
 * walls: ``1/2 k_c w sp(g)^2`` per body sample and wall side, ``g`` the penetration of
   the 15 mm body into the tube of the assigned centreline piece (lateral offset, fixed
   piece per solve), ``sp`` a C1 positive part (exactly zero out of contact); checkpoint
@@ -78,7 +79,7 @@ class Layout:
     def sizes(self):
         n, ns = self.n, self.n_samples
         return [("K", n), ("Q", n), ("tc", n), ("steer", 2),
-                ("pull", 2), ("kt", 1), ("base", 3), ("s_first", 1), ("seg_on", n),
+                ("pull", 2), ("kt", 1), ("teps", 1), ("base", 3), ("s_first", 1), ("seg_on", n),
                 ("samp_a", 2 * ns), ("samp_n", 2 * ns), ("samp_R", ns), ("samp_w", ns),
                 ("samp_F", 2 * ns),
                 ("ring_t", n), ("ring_c", 2 * n), ("ring_n", 2 * n), ("ring_R", n),
@@ -182,8 +183,8 @@ class ChainModel:
         lR = 2 * r * (1 - ca.cos(alpha + q / 2))
         stL = ca.sum1(P["tc"] * (lL - l0)) + P["pull"][0]
         stR = ca.sum1(P["tc"] * (lR - l0)) + P["pull"][1]
-        cons = ca.vertcat(TL - P["steer"][0] * P["kt"] * smooth_pos(stL, 1e-5),
-                          TR - P["steer"][1] * P["kt"] * smooth_pos(stR, 1e-5))
+        cons = ca.vertcat(TL - P["steer"][0] * P["kt"] * smooth_pos(stL, P["teps"]),
+                          TR - P["steer"][1] * P["kt"] * smooth_pos(stR, P["teps"]))
         self._tendon_work = TL * ca.sum1(P["tc"] * lL) + TR * ca.sum1(P["tc"] * lR)
         # walls (tube samples)
         samp_f, samp_fv = [], []
@@ -245,6 +246,7 @@ class ChainModel:
         """A zero parameter vector with sensible neutral values (K = 1, w = 0)."""
         p = np.zeros(self.layout.size)
         p[self.sl["K"]] = 1.0
+        p[self.sl["teps"]] = 1e-5
         p[self.sl["samp_R"]] = 1.0
         p[self.sl["ring_R"]] = 1.0
         return p

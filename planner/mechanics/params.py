@@ -62,18 +62,18 @@ class MechanicsParams:
     version : str; provenance : dict (how and when the values were obtained).
     """
 
-    k_body: float = 0.0004
-    k_jammed: float = 0.12
+    k_body: float = 0.0002
+    k_jammed: float = 0.3
     stiffness_ratio: float = 35.0
     fjm_friction_base: float = 0.0
     fjm_friction_per_rad: float = 0.001
-    fjm_offset_friction: float = 430.0
+    fjm_offset_friction: float = 510.0
     offset_smoothing: float = 2e-5
-    steer_error: float = 0.05
+    steer_error: float = 0.02
     tendon_coupling: float = 1.0
     paper_rig_clearance: float = 0.0085
     mu_wall: float = 0.3
-    k_tendon: float = 1.4e5
+    k_tendon: float = 2.4e5
     k_contact: float = 4000.0
     contact_smoothing: float = 5e-5
     segment_mass: float = 0.0025

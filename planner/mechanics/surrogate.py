@@ -165,14 +165,15 @@ def casadi_force_terms(problem, signed_bends, mode: str = "fjm",
         loadF = ca.vec(ca.horzcat(ca.vertcat(*Fx), ca.vertcat(*Fy)).T)
         tc = ca.DM(np.where(on > 0, params.tendon_coupling, 0.0))
         if mode == "tdcr":
-            # the tendon of the head's bend side drawn in by the eq. (1) change that bends
-            # the head joint from straight to its (steer-error-scaled) planned bend
+            # as in the FTL simulator: the tendon of the head's bend side held at the
+            # eq. (1) length of the body at its (steer-error-scaled) planned shape, head
+            # included (taut at the shape before the steer plus the head's change)
             r_c, a_t = spec.cap_radius, spec.tendon_polar
             l0 = 2 * r_c * (1 - math.cos(a_t))
-            qh = (1 - e) * b[m - 1]
-            pull = ca.vertcat(
-                -params.tendon_coupling * (2 * r_c * (1 - ca.cos(a_t - qh / 2)) - l0),
-                -params.tendon_coupling * (2 * r_c * (1 - ca.cos(a_t + qh / 2)) - l0))
+            qc = ca.vertcat(*[(1 - e) * b[i] for i in range(m)])
+            c_t = params.tendon_coupling
+            pull = ca.vertcat(-c_t * ca.sum1(2 * r_c * (1 - ca.cos(a_t - qc / 2)) - l0),
+                              -c_t * ca.sum1(2 * r_c * (1 - ca.cos(a_t + qc / 2)) - l0))
             steer = ca.vertcat(ca.if_else(b[m - 1] > 0, 1, 0), ca.if_else(b[m - 1] < 0, 1, 0))
         else:
             pull = ca.DM.zeros(2)
@@ -183,7 +184,8 @@ def casadi_force_terms(problem, signed_bends, mode: str = "fjm",
         off += per_stage
         parts = {
             "K": K, "Q": Q, "tc": tc, "steer": steer,
-            "pull": pull, "kt": params.k_tendon, "base": ca.DM(base[sl["base"]]),
+            "pull": pull, "kt": params.k_tendon, "teps": TENDON_SMOOTHING,
+            "base": ca.DM(base[sl["base"]]),
             "s_first": 0.0, "seg_on": onDM,
             "samp_a": samp[0: 2 * S * N], "samp_n": samp[2 * S * N: 4 * S * N],
             "samp_R": samp[4 * S * N: 5 * S * N], "samp_w": samp[5 * S * N: 6 * S * N],
@@ -224,6 +226,11 @@ def casadi_force_terms(problem, signed_bends, mode: str = "fjm",
 
 
 _RF_CACHE: dict = {}
+
+#: m, smoothing of the tendon's positive part in the surrogate (the simulator uses 1e-5 m):
+#: the TDCR stage equilibria sit near the held tendon's slack/taut kink, where a sharp
+#: kink makes the force's derivative w.r.t. the bends useless for the optimiser.
+TENDON_SMOOTHING = 5e-4
 
 
 def _rootfinder(model):

@@ -66,12 +66,25 @@ class Journal:
 
     @classmethod
     def open_existing(cls, path: str) -> Journal:
+        """Open for appending.  A torn last line (no final newline: the host died inside
+        a write) is closed with a newline and marked by a ``torn`` record, so records
+        appended now never fuse with it and :func:`read_records` skips exactly it."""
         try:
             fd = os.open(path, os.O_WRONLY | os.O_APPEND)
+            size = os.fstat(fd).st_size
+            torn = False
+            if size:
+                with open(path, "rb") as f:
+                    f.seek(size - 1)
+                    torn = f.read(1) != b"\n"
         except OSError as exc:
             raise JournalError(f"cannot open journal {path} for --resume: {exc.strerror}.") \
                 from exc
-        return cls(path, fd)
+        j = cls(path, fd)
+        if torn:
+            os.write(fd, b"\n")
+            j.append("torn")
+        return j
 
     def append(self, rtype: str, sync: bool = True, **fields) -> None:
         """Append one record (one ``write``, so a killed host never leaves half a line
@@ -98,6 +111,14 @@ class Journal:
         self.close()
 
 
+def _is_torn_marker(line: bytes) -> bool:
+    try:
+        rec = json.loads(line)
+    except json.JSONDecodeError:
+        return False
+    return isinstance(rec, dict) and rec.get("type") == "torn"
+
+
 def read_records(path: str) -> list[dict]:
     """All complete records of a journal (a torn last line is skipped)."""
     try:
@@ -114,6 +135,8 @@ def read_records(path: str) -> list[dict]:
         except json.JSONDecodeError as exc:
             if i >= len(lines) - 2:       # torn final write
                 break
+            if _is_torn_marker(lines[i + 1]):
+                continue                  # torn write closed by Journal.open_existing
             raise JournalError(f"journal {path} line {i + 1} is not JSON ({exc}).") from exc
     if not out or out[0].get("type") != "header" or out[0].get("format") != FORMAT:
         raise JournalError(f"{path} is not a {FORMAT} journal (no header line).")

@@ -9,6 +9,7 @@ expensive work starts.
 
 from __future__ import annotations
 
+import contextlib
 import json
 import math
 import os
@@ -17,32 +18,49 @@ from pathlib import Path
 
 from .errors import BadInputError
 
-__all__ = ["atomic_write_bytes", "atomic_write_text", "atomic_write_json",
-           "check_output_file", "check_output_dir", "check_input_file", "non_finite_field"]
+__all__ = ["atomic_path", "file_mode", "atomic_write_bytes", "atomic_write_text",
+           "atomic_write_json", "check_output_file", "check_output_dir", "check_input_file",
+           "non_finite_field"]
 
 
-def atomic_write_bytes(path, data: bytes) -> Path:
-    """Write ``data`` to ``path`` atomically (temp file in the same folder, fsync, rename).
+def file_mode() -> int:
+    """The mode a plain ``open(path, 'w')`` gives a new file (0666 minus the umask)."""
+    mask = os.umask(0)
+    os.umask(mask)
+    return 0o666 & ~mask
 
-    The parent folder must exist.  On any failure the temporary file is removed and an
-    existing ``path`` is left as it was.  Returns the Path.
+
+@contextlib.contextmanager
+def atomic_path(path, *, suffix: str = ".tmp"):
+    """Context manager for writers that want a file *name* (matplotlib, Pillow).
+
+    Yields a fresh temporary path in ``path``'s folder (created if missing); when the
+    block ends normally the temporary file gets the ordinary file mode and is renamed
+    onto ``path``; on any exception (Ctrl-C included) it is removed and an existing
+    ``path`` is left as it was.
     """
     path = Path(path)
     directory = path.parent if str(path.parent) else Path(".")
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=directory)
+    directory.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=suffix, dir=directory)
+    os.close(fd)
     try:
-        with os.fdopen(fd, "wb") as fh:
-            fh.write(data)
-            fh.flush()
-            os.fsync(fh.fileno())
-        umask = os.umask(0)
-        os.umask(umask)
-        os.chmod(tmp, 0o666 & ~umask)   # mkstemp creates 0600
+        yield tmp
+        os.chmod(tmp, file_mode())       # mkstemp creates 0600
         os.replace(tmp, path)
     except BaseException:
         Path(tmp).unlink(missing_ok=True)
         raise
-    return path
+
+
+def atomic_write_bytes(path, data: bytes) -> Path:
+    """Write ``data`` to ``path`` atomically (:func:`atomic_path`, fsync'd before the
+    rename).  Returns the Path."""
+    with atomic_path(path) as tmp, open(tmp, "wb") as fh:
+        fh.write(data)
+        fh.flush()
+        os.fsync(fh.fileno())
+    return Path(path)
 
 
 def atomic_write_text(path, text: str) -> Path:

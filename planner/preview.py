@@ -25,7 +25,6 @@ from __future__ import annotations
 
 import math
 import os
-import tempfile
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -40,6 +39,7 @@ from matplotlib.figure import Figure  # noqa: E402
 from matplotlib.patches import Polygon  # noqa: E402
 
 from . import units  # noqa: E402
+from .fileio import atomic_path  # noqa: E402
 
 #: Colours of the paper's Table II: green for FJM-assisted, red for tendon-only.
 FJM_COLOUR = "#009901"
@@ -105,31 +105,17 @@ def _new_figure(width_in: float, height_in: float, dpi: int = 100) -> Figure:
     return fig
 
 
-def _umask_mode() -> int:
-    """File mode a plain ``open(..., 'w')`` would give (0666 minus the umask)."""
-    mask = os.umask(0)
-    os.umask(mask)
-    return 0o666 & ~mask
-
-
 def atomic_savefig(fig: Figure, path: str | os.PathLike, **kwargs) -> Path:
-    """Save ``fig`` to ``path`` through a temp file in the same directory and a rename.
+    """Save ``fig`` to ``path`` through a temp file in the same directory and a rename
+    (:func:`planner.fileio.atomic_path`).
 
     The format follows the suffix of ``path`` (png, pdf, svg).  Never leaves a
     half-written file behind.
     """
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
     fmt = path.suffix.lstrip(".").lower() or "png"
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    os.close(fd)
-    try:
+    with atomic_path(path) as tmp:
         fig.savefig(tmp, format=fmt, **kwargs)
-        os.chmod(tmp, _umask_mode())   # mkstemp creates 0600
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
     return path
 
 
@@ -1131,35 +1117,26 @@ def animate_plan(plan: Mapping, problem, path: str | os.PathLike, *, states=None
 
     shown = set(np.linspace(0, len(bodies) - 1, min(max_frames, len(bodies)))
                 .round().astype(int).tolist())
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".gif", dir=path.parent)
-    os.close(fd)
     writer = PillowWriter(fps=fps)
     lam = 0.0
     laid_out = False
-    try:
-        with writer.saving(fig, tmp, dpi):
-            for k, (centre, label) in enumerate(bodies):
-                poly = _ribbon(centre, hw)
-                inside = raster(poly)
-                swept |= inside
-                white = swept & ~inside
-                lam = float(white.sum() / max(int(inside.sum()), 1))
-                if k not in shown:
-                    continue
-                img.set_data(white.astype(float))
-                body_patch.set_xy(poly)
-                title.set_text(f"{label}   λ_FTL = {lam:.2f}")
-                if not laid_out:      # lay out once, then freeze the layout (speed)
-                    fig.canvas.draw()
-                    fig.set_layout_engine("none")
-                    laid_out = True
-                writer.grab_frame()
-        os.chmod(tmp, _umask_mode())
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+    with atomic_path(path, suffix=".gif") as tmp, writer.saving(fig, tmp, dpi):
+        for k, (centre, label) in enumerate(bodies):
+            poly = _ribbon(centre, hw)
+            inside = raster(poly)
+            swept |= inside
+            white = swept & ~inside
+            lam = float(white.sum() / max(int(inside.sum()), 1))
+            if k not in shown:
+                continue
+            img.set_data(white.astype(float))
+            body_patch.set_xy(poly)
+            title.set_text(f"{label}   λ_FTL = {lam:.2f}")
+            if not laid_out:      # lay out once, then freeze the layout (speed)
+                fig.canvas.draw()
+                fig.set_layout_engine("none")
+                laid_out = True
+            writer.grab_frame()
     return FigureManifest(kind="animation", axes={"animation": "FTL cycles with swept area"},
                           checkpoints=tuple(str(c.name) for c in problem.checkpoints),
                           views=(views[0][0],), frames=len(shown),

@@ -121,3 +121,32 @@ def test_board_reset_between_runs_needs_accept_reset(plan, tmp_path):
         r = _resume(plan, emu, journal, "--accept-reset")
         assert r.returncode == 0, r.stderr
         assert emu.audit(SCHED) == []
+
+
+def test_regression_torn_last_line_then_resume_append_made_the_journal_unreadable(tmp_path):
+    """Bug: a host killed inside a write leaves a torn last line (no newline); the resumed
+    host appended its records to that same line, so the journal's line 3 was no longer
+    JSON and the next --resume failed ("line 3 is not JSON").  Now open_existing closes the torn line and marks it
+    with a 'torn' record, and read_records skips exactly that line."""
+    from hw.journal import Journal
+
+    path = str(tmp_path / "j.jsonl")
+    j = Journal.create(path, run_id=5, schedule_sha="ab", n=3, port="/dev/x")
+    j.append("intent", index=0, id=1)
+    j.close()
+    with open(path, "ab") as f:
+        f.write(b'{"type":"done","ind')              # torn write
+    j = Journal.open_existing(path)
+    j.append("done", index=0, id=1)
+    j.close()
+    recs = read_records(path)
+    assert [r["type"] for r in recs] == ["header", "intent", "torn", "done"]
+    assert replay(path).done == {0}
+    # a non-JSON line elsewhere (not torn, not marked) is still an error
+    with open(path, "ab") as f:
+        f.write(b"garbage\n")
+    j = Journal.open_existing(path)                   # ends with a newline: nothing torn
+    j.append("done", index=1, id=2)
+    j.close()
+    with pytest.raises(Exception, match="line 6 is not JSON"):
+        read_records(path)

@@ -374,19 +374,20 @@ def test_s_curves_at_exactly_15_deg_pass_the_board_bend_check(parts):
 
 
 @settings(max_examples=60, deadline=None, derandomize=True)
-@given(st.lists(st.floats(-0.3, 0.8), min_size=4, max_size=4), st.integers(1, 3))
+@given(st.lists(st.floats(-0.5, 0.5), min_size=4, max_size=4), st.integers(1, 3))
 def test_board_bend_inverse_matches_the_planners_independent_inverse(p, joints):
     """hw.commands.implied_bend_deg (closed-form min-norm bend vector) against
     planner.schedule.implied_head_bend (arc-intersection scan + bisection): same bend,
     including past eq. 1's off-axis peak; both inf for contradictory pulls."""
     table = S.board_table(SPEC)
     pulls_mm = {f"tendon{k + 1}": joints * v for k, v in enumerate(p)}
-    a = hwc.implied_bend_deg(pulls_mm, table, tol_mm=0.0, joints=joints)
+    # both ignore pulls within 1e-9 mm of zero (the planner's 1e-12 m threshold)
+    a = hwc.implied_bend_deg(pulls_mm, table, tol_mm=1e-9, joints=joints)
     b = S.implied_head_bend([units.mm_to_m(joints * v) for v in p], SPEC, joints)
     if math.isinf(a) or math.isinf(b):
         # the scan's 1e-9 ratio slack can accept pulls a hair beyond the exact boundary
         near = hwc.implied_bend_deg({k: v - 1e-6 * joints for k, v in pulls_mm.items()},
-                                    table, tol_mm=0.0, joints=joints)
+                                    table, tol_mm=1e-9, joints=joints)
         assert math.isinf(a) == math.isinf(b) or math.isfinite(near), (p, a, b)
         return
     assert a == pytest.approx(units.rad_to_deg(b), abs=2e-3), (p, a, b)

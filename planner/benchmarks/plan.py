@@ -126,20 +126,57 @@ def _plans(progress, repeats):
     return rows
 
 
+#: ``jsnake plan`` configurations timed in fresh processes: label -> (extra args, env)
+CLI_CONFIGS = (
+    ("default (parallel simulations)", (), {}),
+    ("sequential simulations (JSNAKE_SIM_WORKERS=1)", (), {"JSNAKE_SIM_WORKERS": "1"}),
+)
+
+
+def _run_cli(name, extra=(), env_extra=None):
+    """One ``jsnake plan`` in a fresh process: (wall s, CPU s of the process tree, stage
+    times dict) or (nan, nan, {}) if it failed or printed no prediction."""
+    import json
+    import os
+    import resource
+
+    out = f"/tmp/jsnake-bench-{name}.plan.json"
+    env = dict(os.environ, **(env_extra or {}))
+    r0 = resource.getrusage(resource.RUSAGE_CHILDREN)
+    t0 = time.perf_counter()
+    r = subprocess.run([sys.executable, "-m", "planner.cli", "plan",
+                        str(ROOT / "problems" / f"{name}.toml"), "-o", out, *extra],
+                       capture_output=True, text=True, cwd=ROOT, env=env)
+    wall = time.perf_counter() - t0
+    r1 = resource.getrusage(resource.RUSAGE_CHILDREN)
+    cpu = (r1.ru_utime - r0.ru_utime) + (r1.ru_stime - r0.ru_stime)
+    if r.returncode != 0 or "vs tendon-only" not in r.stdout:
+        return float("nan"), float("nan"), {}
+    try:
+        plan = json.loads(Path(out).read_text())
+        stages = dict(plan["solver"].get("stage_times_s", {}))
+        opt = plan["solver"].get("optimize", {})
+        stages["nlp_build"] = opt.get("build_time_s", float("nan"))
+        stages["nlp_solves"] = opt.get("solve_time_total_s", float("nan"))
+        stages["simulations"] = opt.get("simulate_time_s", float("nan"))
+    except (OSError, ValueError, KeyError):
+        stages = {}
+    return wall, cpu, stages
+
+
 def _cli_times(progress, repeats):
+    """Whole ``jsnake plan`` runs per problem and configuration, interleaved (so drifts of
+    the shared machine's load hit every configuration alike)."""
     out = []
     for name in ("c_gentle", "s_sharp"):
-        ts = []
+        runs = {label: [] for label, _a, _e in CLI_CONFIGS}
         for _ in range(repeats):
-            t0 = time.perf_counter()
-            r = subprocess.run([sys.executable, "-m", "planner.cli", "plan",
-                                str(ROOT / "problems" / f"{name}.toml"), "-o",
-                                f"/tmp/jsnake-bench-{name}.plan.json"],
-                               capture_output=True, text=True, cwd=ROOT)
-            ok = r.returncode == 0 and "vs tendon-only" in r.stdout
-            ts.append(time.perf_counter() - t0 if ok else float("nan"))
-        progress(f"jsnake plan {name}: {_med(ts):.2f} s")
-        out.append((name, ts))
+            for label, extra, env in CLI_CONFIGS:
+                runs[label].append(_run_cli(name, extra, env))
+        for label, _a, _e in CLI_CONFIGS:
+            rs = runs[label]
+            progress(f"jsnake plan {name} [{label}]: {_med([r[0] for r in rs]):.2f} s")
+            out.append((name, label, rs))
     return out
 
 
@@ -237,7 +274,8 @@ def run(args, progress) -> str:
                "the 2D rows used the clearance stand-in")
     progress(fm_note)
     plans = _plans(progress, reps)
-    cli = _cli_times(progress, 1 if quick else 3)
+    cli_reps = 1 if quick else 5
+    cli = _cli_times(progress, cli_reps)
     solvers = _solvers(progress)
     parts = _partitions(progress, quick)
     sizes = (12, 25, 50) if quick else (12, 25, 50, 100, 150, 200)
@@ -284,12 +322,23 @@ def run(args, progress) -> str:
                  f"{_med(r['solve']) * 1e3:.0f} [{lo * 1e3:.0f}-{hi * 1e3:.0f}] | "
                  f"{_med(r['opt_time']) * 1e3:.0f} [{tlo * 1e3:.0f}-{thi * 1e3:.0f}] | "
                  f"{r['n_solves']} | {r['sim_time'] * 1e3:.0f} |")
-    L += ["", "Whole `jsnake plan FILE -o plan.json` in a fresh process (start-up, search, "
-          "optimise, strategy simulations, tendon-only prediction, schedule, write; a run "
-          "that printed no prediction counts as n/a):", ""]
-    for name, ts in cli:
+    L += ["", f"Whole `jsnake plan FILE -o plan.json` in a fresh process ({cli_reps} "
+          "interleaved runs per row; start-up, search, optimise, the simulations of the "
+          "discrete choices and of both modes, schedule, write; a run that printed no "
+          "prediction counts as n/a).  CPU = user + system time of the process and its "
+          "simulation workers.  Stage columns are medians of the times the plan file "
+          "records (s).", "",
+          "| problem | configuration | wall s [min-max] | CPU s | optimise stage | "
+          "NLP build | NLP solves | simulations |", "|---|---|---|---|---|---|---|---|"]
+    for name, label, rs in cli:
+        ts = [r[0] for r in rs]
         lo, hi = _spread(ts)
-        L.append(f"- {name}: {_med(ts):.2f} s [{lo:.2f}-{hi:.2f}]")
+
+        def st(k, rs=rs):
+            return _fmt(_med([r[2].get(k, float("nan")) for r in rs]), 2)
+        L.append(f"| {name} | {label} | {_med(ts):.2f} [{lo:.2f}-{hi:.2f}] | "
+                 f"{_fmt(_med([r[1] for r in rs]), 2)} | {st('optimize')} | "
+                 f"{st('nlp_build')} | {st('nlp_solves')} | {st('simulations')} |")
     L += ["", "## Solvers by name (c_gentle, one segment per cycle, from the reference "
           "bends)", "", "| force model | solver | status | iterations | solve ms | "
           "objective |", "|---|---|---|---|---|---|"]
@@ -334,8 +383,9 @@ def summary_lines() -> list[str]:
             out.append(f"- {r['name']}: peak {opk:.0f} mN optimised vs {npk:.0f} naive, "
                        f"{tpk:.0f} tendon-only; duration {r['dur']:.0f} s vs "
                        f"{r['naive_dur']:.0f} s")
-    for name, ts in _LAST.get("cli", []):
-        out.append(f"- `jsnake plan {name}`: {_med(ts):.2f} s")
+    for name, label, rs in _LAST.get("cli", []):
+        if label == CLI_CONFIGS[0][0]:
+            out.append(f"- `jsnake plan {name}`: {_med([r[0] for r in rs]):.2f} s wall")
     return out
 
 

@@ -55,9 +55,9 @@ def board_table_for_plan(path: str):
 
 
 def _planner_interlocks(path: str, schedule, table) -> None:
-    """For a plan with a ``robot``: the planner's per-cycle head-bend rule
-    (``planner.schedule.check_interlocks``) on top of the board's own interlocks,
-    before anything moves.  Raises BadInputError (exit 2)."""
+    """For a plan with a ``robot``: ``planner.schedule.check_interlocks`` (the board's
+    interlocks, per-cycle head-bend rule included, plus the planner's payout rule) on
+    the board's own table, before anything moves.  Raises BadInputError (exit 2)."""
     data = _load_json(path)
     if not isinstance(data, dict) or not isinstance(data.get("robot"), dict):
         return
@@ -148,9 +148,10 @@ def run(args) -> int:
         drv = Driver(port, window=args.window)
         ident = drv.open()
         print(f"jsnake execute: {ident.describe()}", file=sys.stderr)
-        _planner_interlocks(args.plan, schedule, drv.table)
         printer = None if args.quiet else _ProgressPrinter()
         try:
+            # nothing has moved yet: a refused plan leaves the board as it was
+            _planner_interlocks(args.plan, schedule, drv.table)
             res = drv.execute(schedule, journal_path=args.journal, resume=args.resume,
                               accept_reset=args.accept_reset,
                               progress=printer)

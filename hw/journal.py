@@ -5,7 +5,9 @@ loses nothing: the line is in the page cache), and fsync'd: an ``intent`` is on
 disk before its command is sent (the driver syncs each batch of intents once,
 then sends them); ``ack``/``done``/``sensors`` lines are synced with the next
 batch or record that syncs (after a power loss the board's ``last_done_id``
-restores any lost ``done``).  A torn last line is ignored on reading.  Records:
+restores any lost ``done``).  A torn last line is ignored on reading; before a
+resumed host appends, :meth:`Journal.open_existing` ends a torn line with a newline
+and a ``torn`` record, so new records never fuse with it.  Records:
 
 ``header``  format, run_id, schedule_sha256, n (commands), port, created
 ``boot``    boot_id, firmware, protocol (every time the driver (re)identifies)
@@ -16,6 +18,7 @@ restores any lost ``done``).  A torn last line is ignored on reading.  Records:
 ``done``    index, id, boot_id  (the board reported it complete)
 ``resync``  last_done_id, next_id, boot_id, reason  (ids above last_done_id are void)
 ``fault``   reason, message ; ``end`` status ('completed')
+``torn``    (no fields) the line before it is a torn write, skipped on reading
 
 :func:`replay` folds a journal into what resume needs: which schedule
 indices are done, the id -> index map of live ids, the run id and the last

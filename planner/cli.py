@@ -99,19 +99,17 @@ def main(argv: list[str] | None = None) -> int:
         print(f"{head} {exc.message}", file=sys.stderr)
         return exc.exit_code
     except KeyboardInterrupt:
-        print(f"jsnake {args.command}: interrupted; outputs already written are complete, "
-              "nothing was half-written.", file=sys.stderr)
+        print(f"jsnake {args.command}: interrupted (Ctrl-C).", file=sys.stderr)
         return 1
     except OSError as exc:
         if debug:
             raise
-        name = exc.filename
+        name = exc.filename2 or exc.filename   # os.replace(tmp, dst): dst is the user's
         if name is None:
             print(f"{head} {exc.strerror or exc} (an operating-system error; rerun with "
                   "JSNAKE_DEBUG=1 for the traceback).", file=sys.stderr)
             return 1
-        other = f" -> '{exc.filename2}'" if exc.filename2 else ""
-        print(f"{head} cannot use '{name}'{other}: {exc.strerror or exc}. Check that the "
+        print(f"{head} cannot use '{name}': {exc.strerror or exc}. Check that the "
               "path exists, is of the right kind (file or folder) and is writable, or "
               "choose another path.", file=sys.stderr)
         return 2

@@ -20,7 +20,7 @@ from .errors import BadInputError
 
 __all__ = ["atomic_path", "file_mode", "atomic_write_bytes", "atomic_write_text",
            "atomic_write_json", "check_output_file", "check_output_dir", "check_input_file",
-           "non_finite_field"]
+           "non_finite_field", "sniff_kind"]
 
 
 def file_mode() -> int:
@@ -164,4 +164,20 @@ def non_finite_field(data, prefix: str = "") -> str | None:
             f = non_finite_field(v, f"{prefix}[{i}]")
             if f:
                 return f
+    return None
+
+
+def sniff_kind(path) -> str | None:
+    """'plan', 'problem' or None: what kind of jsnake file ``path`` looks like, from its
+    first 4 KiB (the ``format`` string), so that a plan given where a problem is expected
+    (or the reverse) is named as such.  Never raises."""
+    try:
+        with open(path, "rb") as fh:
+            head = fh.read(4096).decode("utf-8", "replace")
+    except OSError:
+        return None
+    if "jsnake-plan/" in head:
+        return "plan"
+    if "jsnake-problem/" in head:
+        return "problem"
     return None

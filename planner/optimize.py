@@ -1681,7 +1681,7 @@ def prefetch_reference(problem, mode: str = "fjm", strategy: str = "ES1") -> Non
     rc = reference_candidate(problem)
     if rc is not None:
         th, g, cyc = _candidate_job(problem, rc[0], rc[1], mode, strategy)
-        prefetch(problem, th, g, cyc, mode=mode, strategy=strategy)
+        prefetch(problem, th, g, cyc, mode=mode, strategy=strategy, record_rects=False)
 
 
 def choose_by_simulation(problem, result: OptimizeResult, strategies=None, *,
@@ -1740,7 +1740,8 @@ def choose_by_simulation(problem, result: OptimizeResult, strategies=None, *,
         for (part, nb, _src), chk in zip(cands, checks, strict=True):
             if not chk["violations"]:
                 th, g, cyc = _candidate_job(problem, part, nb, result.mode, s0)
-                prefetch(problem, th, g, cyc, mode=result.mode, strategy=s0)
+                prefetch(problem, th, g, cyc, mode=result.mode, strategy=s0,
+                         record_rects=False)
     for (part, nb, source), chk in zip(cands, checks, strict=True):
         if chk["violations"]:
             # a candidate that fails the independent check never competes
@@ -1755,7 +1756,7 @@ def choose_by_simulation(problem, result: OptimizeResult, strategies=None, *,
         cycles = cycles_from_bends(nb, part, problem.dim, order)
         t0 = time.perf_counter()
         pred = predict(problem, th, g, cycles, mode=result.mode, strategy=s0,
-                       record_rects=True)
+                       record_rects=False)
         if pred is None:
             return result
         sc, peak, mean, dur = score(pred, part)
@@ -1775,7 +1776,7 @@ def choose_by_simulation(problem, result: OptimizeResult, strategies=None, *,
     for s_ in strategies[1:] if fjm else []:
         prefetch(problem, th, g, cycles_from_bends(nb, part, problem.dim,
                                                    strategy_order(s_, nf)),
-                 mode="fjm", strategy=s_)
+                 mode="fjm", strategy=s_, record_rects=False)
     if companion:
         if fjm:
             prefetch(problem, th, g, _c, mode="tdcr")
@@ -1794,7 +1795,8 @@ def choose_by_simulation(problem, result: OptimizeResult, strategies=None, *,
             order = strategy_order(s_, nf)
             cycles = cycles_from_bends(nb, part, problem.dim, order)
             t0 = time.perf_counter()
-            pred = predict(problem, th, g, cycles, mode="fjm", strategy=s_, record_rects=True)
+            pred = predict(problem, th, g, cycles, mode="fjm", strategy=s_,
+                           record_rects=False)
             sc, peak, mean, _dur = score(pred, part)
             table.append({"strategy": s_, "peak_mN": peak, "mean_mN": mean,
                           "time_s": time.perf_counter() - t0})

@@ -58,8 +58,6 @@ from .errors import InterlockError
 #: Slack (m) given to the tendons that do not steer a cycle (paid out beyond their
 #: geometric length so they never hold the body, but not so much that they tangle).
 TENDON_SLACK = 0.2e-3
-#: Tolerance (deg) of the planner's bend interlock (micro-step rounding).
-BEND_TOL_DEG = 0.02
 
 
 @dataclass(frozen=True)

@@ -194,6 +194,7 @@ class TwinSettings:
     drive_damping: float = 1.0
     guide_clearance: float = 5.0e-5
     lock_stiffness: float = 0.3
+    nose_corner: float = 0.2
 
     def halved(self) -> TwinSettings:
         """The same replay with half the time step (for convergence checks)."""
@@ -421,7 +422,7 @@ def build_mjcf(problem, *, params: TwinParams | None = None,
         # roll body at the proximal cap centre (r behind the parent's distal pole)
         ppos = f"{-r:.9g} 0 0" if j == N - 1 else f"{L - r:.9g} 0 0"
         if j == 0:    # the head: no rounded nose beyond its distal pole (a flat end)
-            rn = 0.2 * R                 # corner radius of the flat front
+            rn = min(max(float(st.nose_corner), 0.05), 1.0) * R   # corner radius of the front
             xf = L - rn
             yf = R - rn
             body_geom = (f'<geom name="g{j}" class="seg" type="capsule" '
@@ -506,18 +507,16 @@ def _passage(bend, twist, psi, radius):
     return 2 * radius * (1 - np.cos(psi) / np.cos(phi) * np.cos(phi - bend / 2))
 
 
-def fjm_friction_force(spec, mech, bend, azimuth_rel):
-    """Sliding friction (N) of one FJM through one joint passage (the quasi-static
-    model's law, docs/mechanics.md): ``f_base + f_theta * bend + f_off * sp(l - l(10 deg))``
-    with ``l`` the FJM passage length of eq. (1) at ``azimuth_rel`` = channel azimuth -
-    bend direction."""
-    lb = _passage(bend, azimuth_rel, spec.fjm_polar, spec.cap_radius)
-    l10 = _passage(_GENTLE, azimuth_rel, spec.fjm_polar, spec.cap_radius)
-    eps = float(getattr(mech, "offset_smoothing", 2e-5))
-    g = lb - l10
-    excess = 0.5 * (g + np.sqrt(g * g + eps * eps))
-    return (mech.fjm_friction_base + mech.fjm_friction_per_rad * bend
-            + mech.fjm_offset_friction * excess)
+def fjm_friction_force(spec, mech, bend, azimuth_rel=None):
+    """Sliding friction (N) of one FJM through one joint passage of bend ``bend`` (rad,
+    >= 0, array): the quasi-static model's law, the same for every FJM
+    (:func:`planner.mechanics.ftl.fjm_friction_mean`, docs/mechanics.md "Friction of the
+    FJMs"): ``f_base + f_theta * bend + f_off * mean_c(l_c(theta') - l_c(10 deg))`` with
+    ``theta' = 10 deg + sp(bend - 10 deg)`` and ``l_c`` the eq. (1) passage of channel c.
+    ``azimuth_rel`` is ignored (kept for callers of the side-dependent version)."""
+    del azimuth_rel
+    from .mechanics.ftl import fjm_friction_mean  # noqa: PLC0415
+    return np.asarray(fjm_friction_mean(spec, mech, np.asarray(bend, float)), float)
 
 
 @dataclass
@@ -815,18 +814,17 @@ class TwinSim:
         d = self.d
         q = self.joint_angles()
         bend = np.abs(q)
-        gam = np.where(q >= 0, 0.0, math.pi)
         jv = np.arange(self.N) + 1.0
         dep = self.deployed_mask()
         rho = self.spec.fjm_radial
         r = self.spec.cap_radius
         F = np.zeros(self.N)
         mom = np.zeros(self.N)
+        per_joint = fjm_friction_force(self.spec, self.mech, bend)   # same for every FJM
         for i, direction in self.sliders:
             f = self.fjms[i]
             span = np.clip(jv + f.ext, 0.0, 1.0) * dep
-            mag = span * self.fric_scale * fjm_friction_force(self.spec, self.mech, bend,
-                                                              f.azimuth - gam)
+            mag = span * self.fric_scale * per_joint
             F += direction * mag
             mom += -rho * math.cos(f.azimuth) * direction * mag
         for j in np.nonzero(F)[0]:
@@ -1068,16 +1066,16 @@ class TwinSim:
         target needs no tendon in FJM mode; tendon-only keeps holding the body."""
         self.steer_k = int(k)
         if abs(target) <= 1e-12:
+            # a straight head needs no new pull: FJM mode leaves both tendons loose,
+            # tendon-only keeps the held tendon's length as it is (its motor holds it)
             if self.mode == "fjm" or not self.steer_on:
                 self.steer_on = False
                 self.T = 0.0
-                self.update_springs()
-                self._run("steer", self.st.steer_time, self.mech.steer_time)
-                self.settle()
-                return
-            sigma = self.sigma
-        else:
-            sigma = 1.0 if target >= 0 else -1.0
+            self.update_springs()
+            self._run("steer", self.st.steer_time, self.mech.steer_time)
+            self.settle()
+            return
+        sigma = 1.0 if target >= 0 else -1.0
         if sigma != self.sigma:
             self.T = 0.0
         self.sigma = sigma
@@ -1181,13 +1179,19 @@ def run_cycles(sim: TwinSim, cycles, mode: str, progress=None) -> None:
     FJM mode per cycle: release the first FJM (it rides along); advance the base while
     the jammed FJMs stay in the world as rails; steer the new head; jam the first FJM;
     slacken the tendons; for each other FJM: release, extend to the head, jam.
-    Tendon-only mode: the FJMs are absent; advance, then steer and hold the new head.
+    Tendon-only mode: the FJMs stay vented and ride along; advance (the motor keeps the
+    tendon length, so the held tendon keeps bending the body), then draw the tendon in
+    for the new head.
     """
     fjm = mode == "fjm"
     sim.mode = mode
     for i, f in enumerate(sim.fjms):
         f.ext = 0.0
-        f.inserted = fjm
+        # tendon-only (Sec. V-B "without activating the FJMs"): the four FJMs stay vented
+        # and ride along (k_body + 4 k_jammed / ratio, rest straight), as in the
+        # quasi-static model
+        f.inserted = True
+        f.jammed = False
         if fjm:
             sim.kind = "start"
             sim.jam(i)

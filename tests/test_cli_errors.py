@@ -231,3 +231,37 @@ def test_subprocess_has_no_traceback(tmp_path):
     assert "Traceback" not in proc.stderr
     assert proc.stderr.count("\n") == 1 and proc.stderr.startswith("jsnake preview: error: ")
     assert not (tmp_path / "garbage.png").exists()
+
+
+def test_plan_given_where_a_problem_is_expected(plan_file, tmp_path, capsys):
+    assert main(["check", str(plan_file)]) == 2
+    msg = _one_error(_err(capsys), "check")
+    assert "is a plan file, not a problem" in msg and f"jsnake check {C_GENTLE}" in msg
+    assert main(["run", str(plan_file), "-o", str(tmp_path / "o")]) == 2
+    msg = _one_error(_err(capsys), "run")
+    assert "is a plan file, not a problem" in msg and f"jsnake execute {plan_file}" in msg
+    assert not (tmp_path / "o").exists()
+
+
+# --------------------------------------------------------------------------- planner.fileio
+@pytest.mark.parametrize("exc", [RuntimeError, KeyboardInterrupt])
+def test_atomic_path_keeps_the_old_file_when_the_writer_fails(tmp_path, exc):
+    from planner.fileio import atomic_path
+    target = tmp_path / "out.png"
+    target.write_bytes(b"old")
+    with pytest.raises(exc), atomic_path(target) as tmp:
+        Path(tmp).write_bytes(b"half")
+        raise exc()                      # e.g. Ctrl-C in the middle of savefig
+    assert target.read_bytes() == b"old"
+    assert [p.name for p in tmp_path.iterdir()] == ["out.png"]
+
+
+def test_atomic_write_text_replaces_with_the_ordinary_file_mode(tmp_path):
+    from planner.fileio import atomic_write_text, file_mode
+    target = tmp_path / "sub" / "a.md"
+    target.parent.mkdir()
+    target.write_text("old")
+    atomic_write_text(target, "new ✓")
+    assert target.read_text(encoding="utf-8") == "new ✓"
+    assert target.stat().st_mode & 0o777 == file_mode()     # not mkstemp's 0600
+    assert [p.name for p in target.parent.iterdir()] == ["a.md"]

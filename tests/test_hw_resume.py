@@ -126,8 +126,8 @@ def test_board_reset_between_runs_needs_accept_reset(plan, tmp_path):
 def test_regression_torn_last_line_then_resume_append_made_the_journal_unreadable(tmp_path):
     """Bug: a host killed inside a write leaves a torn last line (no newline); the resumed
     host appended its records to that same line, so the journal's line 3 was no longer
-    JSON and the next --resume failed ("line 3 is not JSON").  Now open_existing closes the torn line and marks it
-    with a 'torn' record, and read_records skips exactly that line."""
+    JSON and the next --resume failed ("line 3 is not JSON").  Now open_existing closes
+    the torn line and marks it with a 'torn' record, and read_records skips exactly it."""
     from hw.journal import Journal
 
     path = str(tmp_path / "j.jsonl")

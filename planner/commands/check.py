@@ -17,6 +17,7 @@ import numpy as np
 
 from .. import geometry, units
 from ..errors import BadInputError, JSnakeError
+from ..fileio import sniff_kind
 from ..problem import Problem, load_problem
 
 DESCRIPTION = """\
@@ -262,11 +263,25 @@ def format_text(summ: dict) -> str:
     return "\n".join(lines)
 
 
+def _plan_problem(path) -> str:
+    """The problem file a plan names (field ``problem.file``), or a placeholder."""
+    try:
+        with open(path, encoding="utf-8") as fh:
+            name = (json.load(fh).get("problem") or {}).get("file")
+    except (OSError, ValueError, AttributeError):
+        name = None
+    return str(name) if name else "PROBLEM.toml"
+
+
 def run(args) -> int:
     results = []
     status = 0
     for f in args.files:
         try:
+            if sniff_kind(f) == "plan":
+                raise BadInputError(f"'{f}' is a plan file, not a problem: 'jsnake check' "
+                                    "validates problem files (.toml); check the plan's "
+                                    f"problem instead: 'jsnake check {_plan_problem(f)}'.")
             problem = load_problem(f)
             summ = summarise(problem)
             results.append({"file": f, "ok": True, "summary": summ})

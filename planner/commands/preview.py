@@ -57,13 +57,14 @@ def load_plan(path) -> dict:
     problem file given where a plan is expected is named as such; after it, a NaN or
     infinite number anywhere in the plan is refused naming its field.
     """
-    from ..fileio import check_input_file, non_finite_field
+    from ..fileio import check_input_file, non_finite_field, sniff_kind
     from ..planfile import read_plan
     path = Path(path)
     make = "create one with 'jsnake plan PROBLEM.toml -o plan.json'"
     check_input_file(path, "plan file", hint=f"A plan is the JSON that 'jsnake plan' writes; "
                      f"{make}.", error=PlanFileError)
-    if path.suffix.lower() == ".toml" or "jsnake-problem/" in path.read_text("utf-8")[:4096]:
+    if sniff_kind(path) == "problem" or (path.suffix.lower() == ".toml"
+                                         and sniff_kind(path) != "plan"):
         raise PlanFileError(f"'{path}' is a problem file, not a plan: plan it first with "
                             f"'jsnake plan {path} -o plan.json', then pass plan.json.",
                             file=str(path))

@@ -70,6 +70,14 @@ def read_journal(path) -> JournalData:
         recs = read_records(str(path))
     except HwError as exc:
         raise BadInputError(str(getattr(exc, "message", exc))) from exc
+    bad = next((k for k, r in enumerate(recs) if not isinstance(r, dict)), None)
+    if not recs or bad is not None or not str(recs[0].get("format", "")).startswith(
+            "jsnake-journal/"):
+        where = f"record {bad + 1} is not a JSON object" if bad is not None else \
+            "the first record is not a 'jsnake-journal/1' header"
+        raise BadInputError(f"journal '{path}': {where}, so this is not an execution journal; "
+                            "pass the JSONL file that 'jsnake execute PLAN --journal FILE' or "
+                            "'jsnake run' writes.", file=str(path))
     head = recs[0]
     t0 = float(head.get("t", recs[0].get("t", 0.0)))
     ts = head.get("time_scale")

@@ -15,7 +15,11 @@ For every problem file (default: every ``problems/*.toml``, not ``problems/bad/`
 A progress line per stage goes to stderr; a summary table to stdout (``--json``:
 the same as JSON).  Exit code: 0 when every problem went through, 2 when the only
 failures were bad input (a malformed or infeasible problem file), 1 otherwise.
-Each problem's outputs are replaced; a failed problem does not stop the others.
+Each problem is worked in ``OUTDIR/.<name>.partial/`` and swapped in for
+``OUTDIR/<name>/`` only when all four stages are done, so the previous outputs are
+never mixed with or lost to a failed attempt; a failed (or interrupted) attempt's
+files are kept in ``OUTDIR/<name>.failed/``.  A failed problem does not stop the
+others.  Bad paths and numbers are refused before any work (exit 2).
 """
 
 from __future__ import annotations
@@ -417,9 +421,14 @@ def run_problem(path: Path, out_root: Path, args, prog: _Progress, head: str) ->
         if os.environ.get("JSNAKE_DEBUG"):
             raise
         oc.status, oc.error, oc.exit_code = "failed", f"{type(exc).__name__}: {exc}", 1
+    except BaseException:          # Ctrl-C: park this attempt's files, keep the old ones
+        if stage is not None:
+            _park_partial(stage, out_root / f"{oc.problem}.failed")
+        raise
     if stage is not None:          # failed: keep the previous outputs, park the partial ones
         kept = _park_partial(stage, out_root / f"{oc.problem}.failed")
         if kept:
+            oc.error = oc.error.replace(str(stage), str(kept))   # e.g. the --resume journal
             oc.error += f" (partial outputs of this attempt are in {kept}/; the previous " \
                         f"outputs in {out_root / oc.problem}/, if any, are untouched)"
     if oc.status != "ok":
@@ -466,7 +475,7 @@ def summary_table(outcomes: list[Outcome]) -> str:
 
 
 def run(args) -> int:
-    from ..fileio import check_input_file, check_output_dir
+    from ..fileio import check_input_file, check_output_dir, sniff_kind
     _parse_scale(args.time_scale)
     if not (math.isfinite(args.target_s) and args.target_s > 0):
         raise BadInputError(f"--target-s {args.target_s:g}: expected a positive number of "
@@ -478,6 +487,10 @@ def run(args) -> int:
     for p in paths:
         check_input_file(p, "problem file", text=False,
                          hint="Problem files are TOML, e.g. problems/c_gentle.toml.")
+        if sniff_kind(p) == "plan":
+            raise BadInputError(f"'{p}' is a plan file, not a problem: 'jsnake run' plans "
+                                "problem files (.toml); to run an existing plan use "
+                                f"'jsnake execute {p}' (and 'jsnake preview {p}').")
     out_root = check_output_dir(args.out_dir, "-o")
     prog = _Progress()
     outcomes = []

@@ -536,13 +536,16 @@ class MechanicsForceModel(ForceModel):
         sp = ft.stage_peak
         self.K = int(sp.shape[0])
         self.n = n
-        # the values as one Function, differentiated through a call node: building the
-        # Jacobian this way takes ~0.07 s instead of ~0.17 s on the expression graph
-        # (measured, c_gentle), and evaluates slightly faster
+        # the Jacobian by forward-mode AD with n seeds (one directional derivative per
+        # bend): building it is ~1 ms, where a symbolic ca.jacobian of the rootfinder
+        # graph took 0.37-0.49 s per process (measured, c_gentle); same values to the
+        # last bit, and each evaluation costs about the same (~30 ms)
         self._val = ca.Function("mech_val", [b, ft.parameters], [sp, ft.mean])
         pv = ca.MX.sym("pv", ft.parameters.sparsity())
-        v = ca.vertcat(*self._val(b, pv))
-        self._jac = ca.Function("mech", [b, pv], [v, ca.jacobian(v, b)])
+        self._vf = ca.Function("mech_v", [b, pv], [ca.vertcat(*self._val(b, pv))])
+        self._fwd = self._vf.forward(n)
+        self._seed_b = np.eye(n)
+        self._seed_p = np.zeros((int(ft.parameters.numel()), n))
         self._assigned_at = None
         self._tf_cache: dict = {}
         self.build_time_s = time.perf_counter() - t0
@@ -572,7 +575,9 @@ class MechanicsForceModel(ForceModel):
     def values(self, bends, partition, strategy):
         b = np.asarray(bends, float).ravel()
         pv = self._assign(b)
-        v, Jv = (np.asarray(x) for x in self._jac(b, pv))
+        v = self._vf(b, pv)
+        Jv = np.asarray(self._fwd(b, pv, v, self._seed_b, self._seed_p))
+        v = np.asarray(v)
         K = self.K
         sp, m = v.ravel()[:K], v.ravel()[K:K + 1]
         J, g = Jv[:K, :], Jv[K, :]

@@ -47,8 +47,8 @@ The model (all SI: m, rad, N, s; see ``docs/twin.md`` for the rationale)
   motor drawing in the eq. (1) length change that takes the head to its commanded
   bend; applied as generalised torques with the exact eq. (1) moment arm
   ``r sin(alpha - q/2)`` on both hinges of each rolling joint; loose after the jam in
-  FJM mode (Sec. III-C).  Older parameter sets (``k_steer`` drive, exact target) are
-  still understood.
+  FJM mode (Sec. III-C); in tendon-only mode the motor keeps the tendon length while the
+  base advances, so the held tendon keeps bending the body (docs/mechanics.md).
 * **Walls and friction.**  True Coulomb contact friction ``mu_wall``; the FJM channel
   friction as the model's dead loads while an FJM slides through the body.
 * **Quasi-statics.**  Light segments, damped joints and slow, smooth motions; ring
@@ -162,13 +162,18 @@ class TwinSettings:
         contact (MuJoCo impedance: dmin dmax width).
     base_kp : base slide position gain, N/m; base_force : its force limit, N (a stalled
         base is reported, not hidden).
-    steer_rate : 1/s, convergence rate of the tendon-tension controller; tendon_max : N,
+    tendon_max : N,
         the tension cap (a head blocked by a wall is reported as saturated);
         drive_damping : damping of the stiff tendon drive as a fraction of its critical
         damping (small: a damped drive resists the joint motion of the advancing body
         and presses it on the walls -- not quasi-static).
     guide_clearance : radial clearance of the straight guide behind the entry, m.
     lock_stiffness : N m/rad added to the joints still behind the entry (the rigid stub).
+    nose_corner : corner radius of the head's front, as a fraction of the body radius
+        (0.05-0.99).  0.6 (4.5 mm): the quasi-static model's rings only push a body
+        sample sideways (no axial face), and with the fitted 8.5 mm rig clearance the
+        rings protrude 8.5 mm from the pathway walls; the former 0.2 (1.5 mm) let the
+        head's flat front catch the middle ring's lip on C-Gentle (docs/twin.md).
     """
 
     timestep: float = 1.0e-3
@@ -189,12 +194,11 @@ class TwinSettings:
     contact_solimp: str = "0.95 0.99 0.0005"
     base_kp: float = 2.0e4
     base_force: float = 20.0
-    steer_rate: float = 25.0
     tendon_max: float = 50.0
     drive_damping: float = 1.0
     guide_clearance: float = 5.0e-5
     lock_stiffness: float = 0.3
-    nose_corner: float = 0.2
+    nose_corner: float = 0.6
 
     def halved(self) -> TwinSettings:
         """The same replay with half the time step (for convergence checks)."""
@@ -421,8 +425,8 @@ def build_mjcf(problem, *, params: TwinParams | None = None,
     for j in range(N - 1, -1, -1):
         # roll body at the proximal cap centre (r behind the parent's distal pole)
         ppos = f"{-r:.9g} 0 0" if j == N - 1 else f"{L - r:.9g} 0 0"
-        if j == 0:    # the head: no rounded nose beyond its distal pole (a flat end)
-            rn = min(max(float(st.nose_corner), 0.05), 1.0) * R   # corner radius of the front
+        if j == 0:    # the head: no nose beyond its distal pole, a front with round corners
+            rn = min(max(float(st.nose_corner), 0.05), 0.99) * R   # corner radius
             xf = L - rn
             yf = R - rn
             body_geom = (f'<geom name="g{j}" class="seg" type="capsule" '
@@ -641,7 +645,6 @@ class TwinSim:
         self.mode = "fjm"
         self.steer_on = False
         self.steer_k = 1
-        self.steer_target = 0.0
         self.sliders: list = []    # (fjm index, direction) sliding through the body now
         self._route = _route_s(problem)
         self.update_springs()
@@ -714,14 +717,10 @@ class TwinSim:
         """Joint damping at ``damping_ratio`` of critical for the current stiffness,
         including the tendon drive's while it pulls (quasi-static settling)."""
         kd = self.kh.copy()
-        ks = getattr(self.mech, "k_steer", None)
-        kt = getattr(self.mech, "k_tendon", None)
-        if self.steer_on and self.T > 0.0:
-            if kt is not None:            # the taut tendon is a spring on every joint
-                rho = self.spec.tendon_radial
-                kd += 2.0 * float(kt) * rho * rho * self._coupling() * self.st.drive_damping ** 2
-            elif ks is not None:
-                kd[: self.steer_k] += 2.0 * float(ks) * self.st.drive_damping ** 2
+        if self.steer_on and self.T > 0.0:     # the taut tendon is a spring on every joint
+            rho = self.spec.tendon_radial
+            kd += (2.0 * float(self.mech.k_tendon) * rho * rho * self._coupling()
+                   * self.st.drive_damping ** 2)
         damp = 2.0 * self.st.damping_ratio * np.sqrt(kd * self.hinge_inertia)
         self.m.dof_damping[self.va] = damp
         self.m.dof_damping[self.vb] = damp
@@ -743,13 +742,10 @@ class TwinSim:
         return self.sigma * self.T * tc * np.maximum(arm, 0.0)
 
     def _coupling(self) -> np.ndarray:
-        """(N,) share of the tension acting on each joint: tendon_coupling on every
-        deployed joint for a length-controlled tendon (it runs through all of them),
-        else 1 on the steered head joints and tendon_coupling on the others."""
-        tc = np.where(self.deployed_mask(), float(self.mech.tendon_coupling), 0.0)
-        if getattr(self.mech, "k_tendon", None) is None:
-            tc[: self.steer_k] = 1.0
-        return tc
+        """(N,) share of the tension acting on each joint: ``tendon_coupling`` (1: the
+        tendon is anchored in the tip and runs through every deployed joint) on the
+        deployed joints, 0 behind the entry."""
+        return np.where(self.deployed_mask(), float(self.mech.tendon_coupling), 0.0)
 
     def _passage(self, q) -> np.ndarray:
         """In-plane passage length (m) of the active tendon at joint bends q (eq. 1)."""
@@ -757,40 +753,15 @@ class TwinSim:
         return 2 * r * (1 - np.cos(a - self.sigma * np.asarray(q, float) / 2))
 
     def _steer_update(self) -> None:
-        """Tendon tension while steering (the quasi-static model's steering law).
-
-        With ``mech.k_steer`` (a position-controlled, compliant tendon drive):
-        ``T = k_steer / rho_t * sp(sigma (target - mean head bend))``, ``sp`` a smooth
-        positive part (a tendon cannot push).  Without it (older parameter sets): the
-        tension is integrated until the mean head bend reaches the target exactly."""
+        """Tendon tension of the length-controlled tendon (the quasi-static model's law,
+        docs/mechanics.md "tendon drive"): ``T = k_tendon sp(sum_i c_i (l(q_i) - l(0)) +
+        pull)`` while its motor holds it (``steer_on``), capped at ``tendon_max``."""
         if not self.steer_on:
             return
-        kt = getattr(self.mech, "k_tendon", None)
-        if kt is not None:
-            # length-controlled tendon: T = kt sp(sum_i c_i (l(q_i) - l(0)) + pull)
-            c = self._coupling()
-            x = float(np.sum(c * (self._passage(self.joint_angles()) - self._passage(0.0))))
-            x += self.tendon_pull
-            self.T = min(float(kt) * max(x, 0.0), self.st.tendon_max)
-            self.max_tension = max(self.max_tension, self.T)
-            return
-        k = self.steer_k
-        qh = float(self.joint_angles()[:k].mean())
-        err = self.sigma * (self.steer_target - qh)
-        r, alpha = self.spec.cap_radius, self.spec.tendon_polar
-        ks = getattr(self.mech, "k_steer", None)
-        if ks is not None:
-            eps = 1e-4
-            T = float(ks) / self.spec.tendon_radial * 0.5 * (err + math.sqrt(err * err
-                                                                              + eps * eps))
-            if err < -10 * eps:
-                T = 0.0                       # slack (the smoothing tail is negligible)
-        else:
-            x = alpha - 0.5 * self.sigma * qh
-            arm = max(r * math.sin(x), 1e-4)
-            stiff = float(self.K[:k].mean()) + 0.5 * self.T * r * math.cos(x)
-            T = max(0.0, self.T + self.st.steer_rate * self.m.opt.timestep * stiff / arm * err)
-        self.T = min(T, self.st.tendon_max)
+        c = self._coupling()
+        x = float(np.sum(c * (self._passage(self.joint_angles()) - self._passage(0.0))))
+        x += self.tendon_pull
+        self.T = min(float(self.mech.k_tendon) * max(x, 0.0), self.st.tendon_max)
         self.max_tension = max(self.max_tension, self.T)
 
     def _apply_loads(self, fric: bool = True) -> None:
@@ -1035,28 +1006,10 @@ class TwinSim:
         self.settle()
 
     def steer(self, signed_target: float, k: int) -> None:
-        """Tendons steer the ``k`` head joints to a mean bend of (1 - steer_error) *
-        ``signed_target`` rad and hold it (tension controlled)."""
+        """Tendon steer of the ``k`` head joints towards (1 - steer_error) *
+        ``signed_target`` rad (length control, :meth:`_steer_length`)."""
         e = float(self.mech.steer_error)
-        target = (1.0 - e) * float(signed_target)
-        if getattr(self.mech, "k_tendon", None) is not None:
-            self._steer_length(target, int(k))
-            return
-        self.sigma = 1.0 if target >= 0 else -1.0     # the tendon on the target's side
-        self.steer_k = int(k)
-        start = float(self.joint_angles()[: int(k)].mean())
-        self.steer_target = start
-        self.steer_on = True
-        self.update_springs()
-        n = self._nsteps(self.st.steer_time)
-        n_ramp = max(1, int(0.7 * n))
-
-        def on_step(i):       # the tendon motor moves at a finite speed: ramp the target
-            self.steer_target = start + (target - start) * min(1.0, (i + 1) / n_ramp)
-
-        self._run("steer", self.st.steer_time, self.mech.steer_time, on_step)
-        self.steer_target = target
-        self.settle()
+        self._steer_length((1.0 - e) * float(signed_target), int(k))
 
     def _steer_length(self, target: float, k: int) -> None:
         """Length-controlled steer (the quasi-static model's law): the motor draws the

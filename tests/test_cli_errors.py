@@ -265,3 +265,13 @@ def test_atomic_write_text_replaces_with_the_ordinary_file_mode(tmp_path):
     assert target.read_text(encoding="utf-8") == "new ✓"
     assert target.stat().st_mode & 0o777 == file_mode()     # not mkstemp's 0600
     assert [p.name for p in target.parent.iterdir()] == ["a.md"]
+
+
+def test_report_journal_with_non_object_records(tmp_path, capsys):
+    # regression: a JSON list as a journal gave AttributeError inside hw.journal (exit 1)
+    bad = tmp_path / "list.jsonl"
+    bad.write_text("[1, 2, 3]\n")
+    assert main(["report", str(bad), "-o", str(tmp_path / "r.png")]) == 2
+    msg = _one_error(_err(capsys), "report")
+    assert "record 1 is not a JSON object" in msg and str(bad) in msg
+    assert not (tmp_path / "r.png").exists()

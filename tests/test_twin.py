@@ -104,7 +104,10 @@ def test_ring_force_balances_the_jammed_joint_spring():
     extraction (sign, magnitude, frame) and the spring set-up (2K per hinge)."""
     import mujoco
     prob = _straight_problem()
-    sim = twin.make_sim(prob)
+    # a head with small (1.5 mm) front corners, so that its side at 13.5 mm reaches the
+    # ring at 14 deg (the default 4.5 mm corners start at 10.5 mm): this test checks the
+    # force extraction and the springs, not the nose shape
+    sim = twin.make_sim(prob, settings=twin.TwinSettings(nose_corner=0.2))
     for f in sim.fjms:
         f.inserted = False
     sim.update_springs()

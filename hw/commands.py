@@ -684,8 +684,11 @@ def schedule_from_json(obj: Any, where: str = "schedule") -> list[Command]:
                                 "keeps its command list there).", field=where)
         obj = obj["schedule"]
     if not isinstance(obj, list):
-        raise ScheduleError(f"{where} is {type(obj).__name__}, expected a list of commands.",
-                            field=where)
+        kind = {dict: "an object", str: "a string", bool: "a boolean", int: "a number",
+                float: "a number", type(None): "null"}.get(type(obj), type(obj).__name__)
+        raise ScheduleError(f"field '{where}' is {kind}, expected a list of commands "
+                            "(e.g. [{\"op\": \"home\"}, ...]); 'jsnake plan' writes it as a "
+                            "JSON array.", field=where)
     return [command_from_json(c, f"{where}[{i}]") for i, c in enumerate(obj)]
 
 

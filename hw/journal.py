@@ -53,7 +53,10 @@ class Journal:
 
     @classmethod
     def create(cls, path: str, *, run_id: int, schedule_sha: str, n: int, port: str) -> Journal:
-        """Start a new journal; refuses to overwrite an existing file."""
+        """Start a new journal; refuses to overwrite an existing file or a folder."""
+        if os.path.isdir(path):
+            raise JournalError(f"journal {path} is a folder, not a journal file: give a file "
+                               f"name inside it, e.g. --journal {os.path.join(path, 'run.jsonl')}.")
         try:
             fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_EXCL | os.O_APPEND, 0o644)
         except FileExistsError as exc:
@@ -72,6 +75,9 @@ class Journal:
         """Open for appending.  A torn last line (no final newline: the host died inside
         a write) is closed with a newline and marked by a ``torn`` record, so records
         appended now never fuse with it and :func:`read_records` skips exactly it."""
+        if os.path.isdir(path):
+            raise JournalError(f"journal {path} is a folder, not a journal file: pass the "
+                               "journal file of the execution to continue with --journal.")
         try:
             fd = os.open(path, os.O_WRONLY | os.O_APPEND)
             size = os.fstat(fd).st_size
@@ -117,9 +123,15 @@ class Journal:
 def _is_torn_marker(line: bytes) -> bool:
     try:
         rec = json.loads(line)
-    except json.JSONDecodeError:
+    except (json.JSONDecodeError, UnicodeDecodeError):
         return False
     return isinstance(rec, dict) and rec.get("type") == "torn"
+
+
+def _json_type(v) -> str:
+    """The JSON name of a decoded value's type ('array', 'string', ...)."""
+    return {list: "array", str: "string", bool: "boolean", int: "number", float: "number",
+            type(None): "null"}.get(type(v), type(v).__name__)
 
 
 def read_records(path: str) -> list[dict]:
@@ -134,13 +146,21 @@ def read_records(path: str) -> list[dict]:
         if not line.strip():
             continue
         try:
-            out.append(json.loads(line))
-        except json.JSONDecodeError as exc:
+            rec = json.loads(line)
+        except (json.JSONDecodeError, UnicodeDecodeError) as exc:
             if i >= len(lines) - 2:       # torn final write
                 break
             if _is_torn_marker(lines[i + 1]):
                 continue                  # torn write closed by Journal.open_existing
-            raise JournalError(f"journal {path} line {i + 1} is not JSON ({exc}).") from exc
+            raise JournalError(f"journal {path} line {i + 1} is not JSON ({exc}); the file "
+                               "is damaged or not a journal: start a new execution with "
+                               "another --journal file.") from exc
+        if not isinstance(rec, dict):
+            raise JournalError(f"journal {path} line {i + 1} is a JSON "
+                               f"{_json_type(rec)}, not a record object; the file is damaged "
+                               "or not a jsnake journal: start a new execution with another "
+                               "--journal file.")
+        out.append(rec)
     if not out or out[0].get("type") != "header" or out[0].get("format") != FORMAT:
         raise JournalError(f"{path} is not a {FORMAT} journal (no header line).")
     return out

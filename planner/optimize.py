@@ -63,6 +63,20 @@ Formulation
 * A failed solve raises :class:`~planner.errors.SolveFailedError` carrying the
   solver status, the violated constraints and the last iterate; there is no
   silent fallback.
+* **Independent check.**  Every plan this module returns passed :func:`verify_plan`
+  (numpy FK + ``planner.geometry``): the best solved candidate that passes it is the
+  result (``solver["verification"]`` lists the rejected ones with their violations);
+  when none passes, the status is "verification_failed" (or SolveFailedError) and the
+  result carries no cycles.  :func:`choose_by_simulation` checks its competitors the
+  same way.  :func:`search_path_result` turns the verified search path into a plan
+  for callers that choose that alternative explicitly (``jsnake plan
+  --on-optimize-failure search-path``, reported in the plan).
+* **Cost.**  :func:`predict` memoises simulations on their exact inputs (the FJM
+  order is ignored in tendon-only mode); :class:`SimPool` can run the independent
+  simulations of the discrete choices in forked workers (off by default: no gain
+  measured on the 2-core machine); the force core's true values are memoised per
+  bend vector, and a start's true merit is evaluated only when the trust-region test
+  needs it.
 """
 
 from __future__ import annotations
@@ -502,6 +516,10 @@ class ForceModel:
     def build(self, ctx: NLPContext) -> dict:
         raise NotImplementedError
 
+    def reset(self) -> None:
+        """Forget per-run state (caches, assignments): :func:`optimize` calls it first,
+        so a run in a long process gives what a fresh process gives."""
+
     def values(self, bends, partition, strategy: str) -> np.ndarray:
         return np.zeros(0)
 
@@ -524,7 +542,10 @@ class MechanicsForceModel(ForceModel):
 
     name = "mechanics"
     sequential = True
-    expandable = False
+    #: the NLP holds only the linear model (parameters), not the rootfinder graph, so it
+    #: expands to SX: measured 2x faster IPOPT solves (s_sharp 0.44 -> 0.20 s for the 15
+    #: solves of one optimize(), same bends to 1e-4 deg)
+    expandable = True
 
     def __init__(self, problem, mode: str = "fjm", n: int | None = None):
         from . import mechanics
@@ -536,19 +557,21 @@ class MechanicsForceModel(ForceModel):
         sp = ft.stage_peak
         self.K = int(sp.shape[0])
         self.n = n
-        # the Jacobian by forward-mode AD with n seeds (one directional derivative per
-        # bend): building it is ~1 ms, where a symbolic ca.jacobian of the rootfinder
-        # graph took 0.37-0.49 s per process (measured, c_gentle); same values to the
-        # last bit, and each evaluation costs about the same (~30 ms)
+        # one Jacobian of the stacked values (stage peaks and mean) on the expression
+        # graph: measured in fresh processes (c_gentle) 0.125 s to build and 9.5 ms per
+        # evaluation, vs 0.167 s / 11.4 ms for separate jacobian + gradient and 0.25 s /
+        # 15 ms for forward-mode AD with n seeds
+        v = ca.vertcat(sp, ft.mean)
+        self._jac = ca.Function("mech", [b, ft.parameters], [v, ca.jacobian(v, b)])
         self._val = ca.Function("mech_val", [b, ft.parameters], [sp, ft.mean])
-        pv = ca.MX.sym("pv", ft.parameters.sparsity())
-        self._vf = ca.Function("mech_v", [b, pv], [ca.vertcat(*self._val(b, pv))])
-        self._fwd = self._vf.forward(n)
-        self._seed_b = np.eye(n)
-        self._seed_p = np.zeros((int(ft.parameters.numel()), n))
         self._assigned_at = None
         self._tf_cache: dict = {}
         self.build_time_s = time.perf_counter() - t0
+
+    def reset(self) -> None:
+        self._assigned_at = None
+        self._tf_cache.clear()
+        self.mu = type(self).mu
 
     def _assign(self, bends):
         b = np.asarray(bends, float).ravel()
@@ -575,9 +598,7 @@ class MechanicsForceModel(ForceModel):
     def values(self, bends, partition, strategy):
         b = np.asarray(bends, float).ravel()
         pv = self._assign(b)
-        v = self._vf(b, pv)
-        Jv = np.asarray(self._fwd(b, pv, v, self._seed_b, self._seed_p))
-        v = np.asarray(v)
+        v, Jv = (np.asarray(x) for x in self._jac(b, pv))
         K = self.K
         sp, m = v.ravel()[:K], v.ravel()[K:K + 1]
         J, g = Jv[:K, :], Jv[K, :]
@@ -1312,6 +1333,7 @@ def optimize(problem, search_result=None, mode: str = "fjm", solver: str = "ipop
     if nlp is None:
         nlp = ChainNLP(problem, n, mode=mode, solver=solver, solver_options=solver_options,
                        force_model=force_model, weights=weights, near_bends=warm_bends)
+    nlp.force_model.reset()       # the same answer as in a fresh process
     say(f"NLP built: {n} slots, {nlp.nxv} variables, {nlp.ng} constraints, "
         f"{nlp.build_time_s * 1e3:.0f} ms")
     kmax = max(1, int(max_cycle_segments))
@@ -1528,10 +1550,13 @@ class SimPool:
     other mode) that do not depend on each other; on a multi-core machine they run in
     parallel.  ``submit(...)`` (same arguments as :func:`predict`) queues a simulation;
     :func:`predict` called later with the same inputs waits for it and memoises it.
-    ``workers`` defaults to ``JSNAKE_SIM_WORKERS`` or min(2, cpu count); with one worker
-    (or no ``fork`` start method) nothing is queued and :func:`predict` simulates in the
-    calling process.  A worker that fails is counted in ``PREDICT_STATS["pool_errors"]``
-    and its job re-run in the calling process.  The simulation is deterministic, so
+    ``workers`` defaults to ``JSNAKE_SIM_WORKERS`` or 1; with one worker (or no
+    ``fork`` start method) nothing is queued and :func:`predict` simulates in the calling
+    process.  The default is 1 because on the project's shared 2-core machine two
+    workers did not shorten ``jsnake plan`` (median 2.34 s vs 2.18 s wall over 5
+    interleaved c_gentle runs each, +0.3 s CPU for the forks; ``bench/plan.md``).
+    A worker that fails is counted in ``PREDICT_STATS["pool_errors"]`` and its job
+    re-run in the calling process.  The simulation is deterministic, so
     the pool changes no number, only the wall clock.  Use as a context manager
     (activates itself for :func:`predict`; terminates the workers on exit).
     """
@@ -1541,7 +1566,7 @@ class SimPool:
         import os
         if workers is None:
             env = os.environ.get("JSNAKE_SIM_WORKERS", "")
-            workers = int(env) if env.strip().isdigit() else min(2, os.cpu_count() or 1)
+            workers = int(env) if env.strip().isdigit() else 1
         self.workers = int(workers)
         self.pool = None
         self.pending: dict = {}

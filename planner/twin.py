@@ -28,8 +28,8 @@ The model (all SI: m, rad, N, s; see ``docs/twin.md`` for the rationale)
 * **Walls.**  2D tubes become short thin boxes along both walls (inner faces on
   the wall line, chords of <= ``wall_spacing``).  A ring coaxial with its tube takes
   over the wall chords inside its thickness; a ring narrower than the tube (the
-  paper rig: walls widened by the fitted ``paper_rig_clearance``) is a rounded
-  capsule lip per side.  Every touch of a ring is a contact with a ring geom.
+  paper rig: walls widened by the fitted ``paper_rig_clearance``) is a round lip per
+  side (``TwinSettings.ring_lip_radius``).  Every touch of a ring is a contact with a ring geom.
   Behind the entry the not-yet-deployed joints are locked and their segments ride in
   a frictionless straight guide (the quasi-static model's rigid stub).
 * **FJM jamming.**  Every FJM ``i`` is tracked as an object of its own: its
@@ -174,6 +174,12 @@ class TwinSettings:
         sample sideways (no axial face), and with the fitted 8.5 mm rig clearance the
         rings protrude 8.5 mm from the pathway walls; the former 0.2 (1.5 mm) let the
         head's flat front catch the middle ring's lip on C-Gentle (docs/twin.md).
+    ring_lip_radius : m, radius of the round lip (a cylinder normal to the plane, its
+        innermost line at the ring's inner radius) that stands for a ring narrower than
+        its pathway; <= half the ring thickness: the former flat 3 mm lip with rounded
+        edges.  10 mm: the quasi-static ring is a lateral-only sample at the ring's axial
+        position (no end face), and a lip protruding 8.5 mm (the fitted rig clearance)
+        with 1.5 mm edges caught the body and stalled every full C-Gentle replay.
     """
 
     timestep: float = 1.0e-3
@@ -199,6 +205,7 @@ class TwinSettings:
     guide_clearance: float = 5.0e-5
     lock_stiffness: float = 0.3
     nose_corner: float = 0.6
+    ring_lip_radius: float = 0.01
 
     def halved(self) -> TwinSettings:
         """The same replay with half the time step (for convergence checks)."""
@@ -348,11 +355,19 @@ def build_mjcf(problem, *, params: TwinParams | None = None,
         # a ring narrower (or wider) than its tube: on each side a capsule along the ring
         # axis whose inner surface is at the ring's inner radius over its thickness, with
         # rounded edges (radius = half the thickness) the body slides over
+        rl = float(st.ring_lip_radius)
         for side, sgn in (("l", 1.0), ("r", -1.0)):
-            off = c + sgn * (cp.inner_radius + h) * n_r
-            a, b = off - 0.5 * h * ax, off + 0.5 * h * ax
             name = f"ring{ri}{side}"
             ring_geoms[ri].append(name)
+            if rl > h:     # a round lip: a cylinder normal to the plane
+                off = c + sgn * (cp.inner_radius + rl) * n_r
+                a = off - np.array([0.0, 0.0, hz])
+                b = off + np.array([0.0, 0.0, hz])
+                geoms.append(f'<geom name="{name}" class="ring" type="capsule" '
+                             f'fromto="{_fmt(a)} {_fmt(b)}" size="{rl:.9g}"/>')
+                continue
+            off = c + sgn * (cp.inner_radius + h) * n_r
+            a, b = off - 0.5 * h * ax, off + 0.5 * h * ax
             geoms.append(f'<geom name="{name}" class="ring" type="capsule" '
                          f'fromto="{_fmt(a)} {_fmt(b)}" size="{h:.9g}"/>')
 
@@ -462,6 +477,11 @@ def build_mjcf(problem, *, params: TwinParams | None = None,
     acts = (f'<actuator><position name="base_act" joint="slide" kp="{st.base_kp:.9g}" '
             f'forcerange="{-st.base_force:.9g} {st.base_force:.9g}" '
             f'kv="{2 * math.sqrt(st.base_kp * 10 * st.segment_mass):.9g}"/></actuator>')
+    # the tendon's damping (rank one: along its length, MuJoCo integrates it implicitly);
+    # its coefficients (the eq. (1) moment arms) are set during the replay
+    tendon = ('<tendon><fixed name="tdn" damping="0">'
+              + "".join(f'<joint joint="a{j}" coef="0"/><joint joint="b{j}" coef="0"/>'
+                        for j in range(N)) + "</fixed></tendon>")
     g = problem.gravity
     grav = np.zeros(3) if g is None else np.asarray(g, float)
     mu = params.wall_friction
@@ -490,6 +510,7 @@ def build_mjcf(problem, *, params: TwinParams | None = None,
 {chain}
 </worldbody>
 <equality>{eqs}</equality>
+{tendon}
 {acts}
 </mujoco>
 """
@@ -602,6 +623,8 @@ class TwinSim:
         self.va, self.vb = m.jnt_dofadr[self.ja], m.jnt_dofadr[self.jb]
         self.slide_q = m.jnt_qposadr[nid(obj.mjOBJ_JOINT, "slide")]
         self.base_act = nid(obj.mjOBJ_ACTUATOR, "base_act")
+        self.tdn = nid(obj.mjOBJ_TENDON, "tdn")
+        self.tdn_wrap = int(m.tendon_adr[self.tdn]) + np.arange(2 * N)   # a0 b0 a1 b1 ...
         self._fric = np.zeros(m.nv)
         self.fric_scale = 1.0
         self.geom_seg = np.full(m.ngeom, -1, dtype=int)
@@ -717,13 +740,26 @@ class TwinSim:
         """Joint damping at ``damping_ratio`` of critical for the current stiffness,
         including the tendon drive's while it pulls (quasi-static settling)."""
         kd = self.kh.copy()
-        if self.steer_on and self.T > 0.0:     # the taut tendon is a spring on every joint
-            rho = self.spec.tendon_radial
-            kd += (2.0 * float(self.mech.k_tendon) * rho * rho * self._coupling()
-                   * self.st.drive_damping ** 2)
         damp = 2.0 * self.st.damping_ratio * np.sqrt(kd * self.hinge_inertia)
         self.m.dof_damping[self.va] = damp
         self.m.dof_damping[self.vb] = damp
+        # the taut tendon is one stiff spring along its length (rank one, k_tendon times
+        # the eq. (1) arms): damp that mode alone, critically (a per-joint damping of its
+        # stiffness over-damps the soft joint modes: the head crept at 0.8 deg/s after a
+        # steer and the statics were off by 6 % of the tendon torque)
+        arm = np.zeros(self.N)
+        ct = 0.0
+        if self.steer_on and self.T > 0.0:
+            q = self.joint_angles()
+            arm = self._coupling() * np.maximum(
+                self.spec.cap_radius * np.sin(self.spec.tendon_polar - 0.5 * self.sigma * q),
+                0.0)
+            jj = float(2.0 * np.sum(arm * arm))
+            if jj > 0.0:
+                ct = (2.0 * self.st.drive_damping
+                      * math.sqrt(float(self.mech.k_tendon) * self.hinge_inertia / jj))
+        self.m.wrap_prm[self.tdn_wrap] = np.repeat(arm, 2)
+        self.m.tendon_damping[self.tdn] = ct
 
     # ---- loads applied every step -----------------------------------------
     def _tendon_torques(self) -> np.ndarray:

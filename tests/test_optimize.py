@@ -422,3 +422,27 @@ def test_predict_memo_returns_the_same_prediction_for_the_same_inputs():
     assert d is not a
     assert d.metrics["peak_wall_force_n"] == pytest.approx(a.metrics["peak_wall_force_n"],
                                                            rel=1e-12)
+
+
+def test_simulation_pool_gives_the_same_predictions_as_the_calling_process():
+    """Two forked workers (real processes) simulate the naive plan's four FJM orders; the
+    predictions equal the in-process ones exactly (the pool changes only the clock)."""
+    prob = load_problem(ROOT / "problems" / "s_gentle.toml")   # a fresh object: no memo
+    th, g, _cyc, ref = O.naive_plan(prob)
+    jobs = [O.cycles_from_bends(ref, (1,) * len(ref), 2, O.strategy_order(s))
+            for s in O.STRATEGIES]
+    with O.SimPool(workers=2) as pool:
+        assert pool.pool is not None
+        for s, cyc in zip(O.STRATEGIES, jobs, strict=True):
+            O.prefetch(prob, th, g, cyc, mode="fjm", strategy=s, record_rects=False)
+        jobs0 = O.PREDICT_STATS.get("pool_jobs", 0)
+        par = [O.predict(prob, th, g, cyc, mode="fjm", strategy=s, record_rects=False)
+               for s, cyc in zip(O.STRATEGIES, jobs, strict=True)]
+        assert O.PREDICT_STATS.get("pool_jobs", 0) == jobs0 + 4
+    assert O._ACTIVE_POOL is None and pool.pool is None
+    from planner import mechanics
+    for s, cyc, p in zip(O.STRATEGIES, jobs, par, strict=True):
+        want = mechanics.simulate(prob, th, g, cyc, mode="fjm", strategy=s, record_rects=False)
+        assert p.strategy == s
+        assert p.metrics["peak_wall_force_n"] == want.metrics["peak_wall_force_n"]
+        assert p.forces == want.forces

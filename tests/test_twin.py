@@ -230,7 +230,10 @@ def test_head_nose_does_not_catch_on_the_ring_edge_regression(short_replays):
     109 N on the ring, the base stalled at 6.36 slots.  Rounded nose + ring boxes on
     the wall chords / rounded ring lips: the head slides past (8 cycles replayed).  (It
     may still press a protruding ring lip briefly -- 2.4 N for 40 ms in cycle 7 with the
-    calibrated 1 mm rig clearance -- but never locks.)"""
+    calibrated 1 mm rig clearance -- but never locks.)  Again with M2's refit (8.5 mm rig
+    clearance, the rings protrude 8.5 mm): the flat front's 1.5 mm corners caught the
+    middle ring's lip in cycle 7 (ring1r on the nose, 2.7 N; base 6.47 of 7 slots,
+    "stalled"); now 4.5 mm corners and round 10 mm lips."""
     res = short_replays[0]
     assert res.status == "ok"
     assert res.diagnostics["max_penetration_mm"] < 1.0
@@ -310,3 +313,39 @@ def test_emulator_sensor_model_follows_the_compiled_schedule(short_replays, c_ge
     assert readings[-1][0] == pytest.approx(8 * 15.0, abs=0.01)
     assert model._last > 0.9 * len(res.records) - 200
     assert max(r["top"] for _, r in readings) == 0.0            # never reached
+
+
+# ---------------------------------------------------------------------------- M2 model
+def test_tendon_only_fjms_ride_vented_as_in_the_mechanics_model(c_gentle):
+    """Tendon-only (Sec. V-B, docs/mechanics.md): the four FJMs stay vented and ride
+    along, so every deployed joint has k_body + 4 k_jammed / ratio towards straight
+    (before: the twin dropped them, k_body alone, 60x softer); the motor keeps holding
+    the tendon while the base advances, and FJM friction is one value for all FJMs."""
+    sim = twin.make_sim(c_gentle)
+    cyc = twin.default_cycles(c_gentle.reference_bends())[:3]
+    twin.run_cycles(sim, cyc, "tdcr")
+    mech = sim.mech
+    dep = sim.deployed_mask()
+    assert dep.sum() == 3
+    assert np.allclose(sim.K[dep], mech.k_body + 4 * mech.k_jammed / mech.stiffness_ratio)
+    assert not any(f.jammed for f in sim.fjms) and all(f.inserted for f in sim.fjms)
+    assert sim.steer_on and sim.T > 0.0          # the 10 deg head of cycle 3 is held
+    pull = sim.tendon_pull
+    sim.advance(1)                                # the base advances: length kept
+    assert sim.steer_on and sim.tendon_pull == pull and sim.T > 0.0
+    from planner.mechanics.ftl import fjm_friction_mean
+    b = np.radians([5.0, 12.0, 15.0])
+    assert np.allclose(twin.fjm_friction_force(c_gentle.robot, mech, b),
+                       fjm_friction_mean(c_gentle.robot, mech, b), rtol=1e-12)
+
+
+def test_full_c_gentle_replay_passes_the_protruding_ring_lips_regression(c_gentle):
+    """Bug (M2's refit, paper_rig_clearance 8.5 mm: the rings protrude 8.5 mm from the
+    pathway walls): the body's front caught the middle ring's 3 mm lip in cycle 7 of
+    every C-Gentle replay (tendon-only: base stalled 8 mm short, then the tension
+    saturated at 50 N and the base ended 72 mm short in cycle 12).  Round 10 mm lips
+    (the quasi-static ring is a lateral-only sample) and 4.5 mm head corners: the whole
+    12-cycle replay passes."""
+    res = twin.simulate(c_gentle, mode="tdcr")
+    assert res.status == "ok", res.diagnostics
+    assert res.forces_mn()["middle"]["phase2"] > 0.0     # it does press the middle ring

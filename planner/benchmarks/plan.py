@@ -8,7 +8,9 @@ discrete choices measured, and the solve time against path length up to 200 segm
   ``planner.mechanics.simulate`` (planar; 3D problems report the NLP's stand-in
   objective only) and scheduled by :func:`planner.schedule.compile_schedule`.
 * **Solve times**: NLP build, the chosen solve and the whole optimisation (medians and
-  spreads over repeats), and the whole ``jsnake plan`` command in a fresh process.
+  spreads over repeats), and the whole ``jsnake plan`` command in fresh processes (5
+  interleaved runs per configuration: default, two simulation workers, no bytecode
+  cache), wall and CPU, with the stage times the plan file records.
 * **Solvers** by name on the same problem; **partitions**: the DP candidates against
   exhaustive enumeration of every composition; **strategies** ES1..ES4 by simulation.
 * **Scaling**: a serpentine 20 mm channel traced by a chain of n segments (10 deg bends),
@@ -128,8 +130,10 @@ def _plans(progress, repeats):
 
 #: ``jsnake plan`` configurations timed in fresh processes: label -> (extra args, env)
 CLI_CONFIGS = (
-    ("default (parallel simulations)", (), {}),
-    ("sequential simulations (JSNAKE_SIM_WORKERS=1)", (), {"JSNAKE_SIM_WORKERS": "1"}),
+    ("default", (), {}),
+    ("2 simulation workers (JSNAKE_SIM_WORKERS=2)", (), {"JSNAKE_SIM_WORKERS": "2"}),
+    ("no bytecode cache (as this sandbox runs: every module compiled at start)", (),
+     {"PYTHONDONTWRITEBYTECODE": "1", "PYTHONPYCACHEPREFIX": "<fresh>"}),
 )
 
 
@@ -141,7 +145,16 @@ def _run_cli(name, extra=(), env_extra=None):
     import resource
 
     out = f"/tmp/jsnake-bench-{name}.plan.json"
-    env = dict(os.environ, **(env_extra or {}))
+    env = dict(os.environ)
+    # a normal installation caches bytecode; this sandbox sets PYTHONDONTWRITEBYTECODE,
+    # which recompiles every module at each start (~0.4 s): measured as its own row
+    env.pop("PYTHONDONTWRITEBYTECODE", None)
+    env.update(env_extra or {})
+    fresh = None
+    if env.get("PYTHONPYCACHEPREFIX") == "<fresh>":      # an empty cache: nothing to read
+        import tempfile
+        fresh = tempfile.mkdtemp(prefix="jsnake-nopyc-")
+        env["PYTHONPYCACHEPREFIX"] = fresh
     r0 = resource.getrusage(resource.RUSAGE_CHILDREN)
     t0 = time.perf_counter()
     r = subprocess.run([sys.executable, "-m", "planner.cli", "plan",
@@ -150,6 +163,9 @@ def _run_cli(name, extra=(), env_extra=None):
     wall = time.perf_counter() - t0
     r1 = resource.getrusage(resource.RUSAGE_CHILDREN)
     cpu = (r1.ru_utime - r0.ru_utime) + (r1.ru_stime - r0.ru_stime)
+    if fresh is not None:
+        import shutil
+        shutil.rmtree(fresh, ignore_errors=True)
     if r.returncode != 0 or "vs tendon-only" not in r.stdout:
         return float("nan"), float("nan"), {}
     try:

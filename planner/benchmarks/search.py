@@ -205,6 +205,5 @@ def _write_arena_log(path: Path, runs: dict, time_limit: float, seeds: int, tota
                 lines.append(f"{r.time_s:.6f}; {solved}; {solved}; "
                              f"{r.diagnostics.get('propagations', 0)}; {cost}; {clr}; ")
             lines.append(".")
-        tmp = target.with_suffix(target.suffix + ".tmp")
-        tmp.write_text("\n".join(lines) + "\n")
-        tmp.replace(target)
+        from ..fileio import atomic_write_text
+        atomic_write_text(target, "\n".join(lines) + "\n")

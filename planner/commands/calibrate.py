@@ -9,9 +9,7 @@ model), both atomically.
 from __future__ import annotations
 
 import json
-import os
 import sys
-import tempfile
 import time
 from pathlib import Path
 
@@ -42,11 +40,26 @@ def register(sub) -> None:
 
 
 def _atomic_write(path: Path, text: str) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    with os.fdopen(fd, "w") as fh:
-        fh.write(text)
-    os.replace(tmp, path)
+    """``planner.fileio.atomic_write_text`` (temp file removed on failure, normal mode)."""
+    from ..fileio import atomic_write_text
+    atomic_write_text(path, text)
+
+
+def _check_args(args) -> None:
+    """Refuse bad flags before any work (BadInputError, exit 2)."""
+    from ..errors import BadInputError
+    from ..fileio import check_input_file, check_output_file
+    if args.max_evals < 1:
+        raise BadInputError(f"--max-evals is {args.max_evals}, expected an integer >= 1 "
+                            "(default 80).", field="--max-evals")
+    if args.report_only:
+        if args.output is not None:
+            check_input_file(args.output, "-o parameter file",
+                             hint="With --report-only, -o names the parameter JSON to "
+                                  "evaluate; omit it for the packaged one.")
+    elif args.output is not None:
+        check_output_file(args.output, "-o", what="parameter file")
+    check_output_file(args.report, "--report", what="report")
 
 
 def run(args) -> int:
@@ -56,6 +69,7 @@ def run(args) -> int:
     def progress(msg):
         print(f"[calibrate] {msg}", file=sys.stderr, flush=True)
 
+    _check_args(args)
     scenarios = cal.load_scenarios(args.problems_dir)
     t0 = time.perf_counter()
     if args.report_only:

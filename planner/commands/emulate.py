@@ -35,8 +35,9 @@ def run(args) -> int:
     from hw.emulator import Emulator, run_forever
     from hw.errors import HwError
 
-    from .execute import board_table_for_plan
+    from .execute import board_table_for_plan, check_time_scale
 
+    check_time_scale(args.time_scale)
     table = board_table_for_plan(args.plan) if args.plan else PROTOTYPE_AXES
     try:
         emu = Emulator(args.port, time_scale=args.time_scale, faults=args.faults,

@@ -3,8 +3,10 @@
 from __future__ import annotations
 
 import json
+import math
 import sys
 import time
+from pathlib import Path
 
 from ..errors import BadInputError, ExecutionError, PlanFileError
 
@@ -71,17 +73,47 @@ def _planner_interlocks(path: str, schedule, table) -> None:
         raise BadInputError(f"plan file {path}: {exc.message}") from exc
 
 
+_MAKE = ("A plan is the JSON that 'jsnake plan' writes (its 'schedule' key holds the "
+         "command list), or a bare JSON list of commands.")
+
+
 def _load_json(path: str):
+    """The JSON of an execute input, checked.  A file that declares a plan ``format``
+    and either carries a ``robot`` or a format other than ``planner.planfile.FORMAT``
+    goes through the shared plan loader (``commands.preview.load_plan``: format,
+    robot, path, schedule, NaN/inf); a bare command list, a ``{"schedule": [...]}``
+    document or a robot+schedule document is refused if any number is NaN/inf.
+    Raises PlanFileError (exit 2) naming the file and the field."""
+    from ..fileio import check_input_file, non_finite_field
+    from ..planfile import FORMAT
+    from .preview import load_plan
+
+    check_input_file(path, "plan file", hint=_MAKE, error=PlanFileError)
     try:
-        with open(path, encoding="utf-8") as f:
-            return json.load(f)
-    except FileNotFoundError as exc:
-        raise PlanFileError(f"plan file {path} does not exist.") from exc
-    except (OSError, UnicodeDecodeError) as exc:
-        raise PlanFileError(f"cannot read plan file {path}: {exc}.") from exc
+        data = json.loads(Path(path).read_text(encoding="utf-8"))
+    except OSError as exc:
+        raise PlanFileError(f"cannot read plan file {path}: {exc.strerror}.",
+                            file=str(path)) from None
     except json.JSONDecodeError as exc:
         raise PlanFileError(f"plan file {path} is not valid JSON (line {exc.lineno}, column "
-                            f"{exc.colno}: {exc.msg}).") from exc
+                            f"{exc.colno}: {exc.msg}).", file=str(path)) from None
+    if isinstance(data, dict) and "format" in data and (
+            "robot" in data or data.get("format") != FORMAT):
+        return load_plan(path)
+    bad = non_finite_field(data)
+    if bad:
+        raise PlanFileError(f"plan file {path}: field '{bad}' is NaN or infinite, expected a "
+                            "finite number; the file was edited or damaged: re-run "
+                            "'jsnake plan'.", file=str(path), field=bad)
+    return data
+
+
+def check_time_scale(value: float, flag: str = "--time-scale") -> float:
+    """``value`` if it is a finite number >= 0, else BadInputError naming ``flag``."""
+    if not math.isfinite(value) or value < 0:
+        raise BadInputError(f"{flag} is {value:g}, expected a finite number >= 0 (1 real "
+                            "time, 0.01 fast, 0 instant).", field=flag)
+    return value
 
 
 def read_schedule(path: str):
@@ -132,6 +164,15 @@ def run(args) -> int:
                             "none of the previous execution's state.")
     if args.window < 1:
         raise BadInputError(f"--window is {args.window}, expected >= 1.")
+    check_time_scale(args.time_scale)
+    if args.journal:
+        from ..fileio import check_output_file
+        if Path(args.journal).is_dir():
+            raise BadInputError(f"--journal {args.journal}: is a folder, not a journal file; "
+                                "give a file name inside it, e.g. --journal "
+                                f"{Path(args.journal) / 'execute.jsonl'}.", field="--journal")
+        if not args.resume:
+            check_output_file(args.journal, "--journal", what="journal")
     emu = None
     try:
         if args.port is None:

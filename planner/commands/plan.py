@@ -14,6 +14,15 @@ A stage is ``fn(ctx) -> None``; it may raise a :class:`~planner.errors.JSnakeErr
 ``add_arguments(parser)`` functions listed in :data:`ARGUMENT_HOOKS`.  Progress goes to
 stderr, a short summary to stdout; the plan file is written atomically and only when every
 stage succeeded.
+
+The optimise stage never writes a plan that failed the independent check: when the
+optimisation fails (no candidate solved, or none passed the check), ``--on-optimize-failure
+search-path`` (default) plans the verified search path, one segment per cycle, and says so
+on stderr, in the summary (WARNING lines), in ``solver.optimize`` (``status`` /
+``result`` "search_path", ``optimize_failure``) and in ``path.source`` ("search");
+``--on-optimize-failure fail`` exits 1 and writes nothing.  ``predicted`` carries both
+modes' forces of the planned path (the plan's mode, plus ``tendon_only`` or ``fjm``, and
+``compare``), so the preview and the summary compare them without re-simulating.
 """
 
 from __future__ import annotations

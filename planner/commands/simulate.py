@@ -52,20 +52,26 @@ def register(sub) -> None:
 
 def _load_input(path: str):
     """(problem, bends (n,), directions (n,), cycles or None, source kind)."""
+    from ..fileio import check_input_file
     from ..problem import load_problem
     from ..schedule import Cycle
+    from .preview import load_plan
     f = Path(path)
-    if not f.is_file():
+    if not f.exists():
         raise BadInputError(f"{path}: file not found (expected a problem .toml or a plan "
-                            ".json).")
+                            ".json).", file=str(path))
     if f.suffix.lower() == ".json":
+        check_input_file(f, "plan file", error=PlanFileError,
+                         hint="Give a plan .json written by 'jsnake plan' (or a problem "
+                              ".toml); this is not a text/JSON file.")
         try:
-            plan = json.loads(f.read_text())
+            plan = json.loads(f.read_text(encoding="utf-8"))
         except json.JSONDecodeError as exc:
-            raise PlanFileError(f"{path}: not valid JSON ({exc}).") from None
+            raise PlanFileError(f"{path}: not valid JSON ({exc}).", file=str(path)) from None
         if not isinstance(plan, dict) or "path" not in plan or "cycles" not in plan:
             raise PlanFileError(f"{path}: a plan file needs 'path' and 'cycles' sections "
-                                "(DESIGN.md plan shape).")
+                                "(DESIGN.md plan shape).", file=str(path))
+        plan = load_plan(f)     # the shared checks: format, robot, path, NaN/inf
         prob_info = plan.get("problem") or {}
         pfile = prob_info.get("file")
         if not pfile:
@@ -96,6 +102,7 @@ def _load_input(path: str):
                 raise PlanFileError(f"{path}: field 'cycles[{i}]' must have 'segments', "
                                     f"'bend_deg', 'direction_deg', 'fjm_order' ({exc}).") from None
         return problem, bends, dirs, cycles, "plan"
+    check_input_file(f, "problem file", hint="Give a problem .toml (or a plan .json).")
     problem = load_problem(f)
     sb = np.asarray(problem.reference_bends(), float)
     if sb.ndim != 1:
@@ -109,6 +116,11 @@ def run(args) -> int:
     if getattr(args, "engine", "quasistatic") == "mujoco":
         from ..twin import simulate  # same call shape and result fields (twin.TwinResult)
     from ..schedule import Cycle
+    if args.params is not None:
+        from ..fileio import check_input_file
+        check_input_file(args.params, "--params mechanics parameter file",
+                         hint="Give the JSON that 'jsnake calibrate -o FILE' writes, or omit "
+                              "--params for the packaged one.")
     problem, bends, dirs, cycles, kind = _load_input(args.file)
     params = load_params(args.params)
     if args.all_strategies:

@@ -156,10 +156,10 @@ def read_records(path: str) -> list[dict]:
                                "is damaged or not a journal: start a new execution with "
                                "another --journal file.") from exc
         if not isinstance(rec, dict):
-            raise JournalError(f"journal {path} line {i + 1} is a JSON "
-                               f"{_json_type(rec)}, not a record object; the file is damaged "
-                               "or not a jsnake journal: start a new execution with another "
-                               "--journal file.")
+            raise JournalError(f"journal {path} line {i + 1}: record {len(out) + 1} is not a "
+                               f"JSON object (it is a JSON {_json_type(rec)}); the file is "
+                               "damaged or not a jsnake journal: start a new execution with "
+                               "another --journal file.")
         out.append(rec)
     if not out or out[0].get("type") != "header" or out[0].get("format") != FORMAT:
         raise JournalError(f"{path} is not a {FORMAT} journal (no header line).")

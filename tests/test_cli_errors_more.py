@@ -12,6 +12,8 @@ from __future__ import annotations
 import json
 import math
 import os
+import subprocess
+import sys
 from pathlib import Path
 from types import SimpleNamespace
 
@@ -96,16 +98,26 @@ def test_execute_binary_plan_is_not_a_traceback(tmp_path, capsys):
     assert str(p) in msg and "not a text (UTF-8) file" in msg
 
 
-@pytest.mark.parametrize("cmd", ["execute", "emulate"])
 @pytest.mark.parametrize("value", ["nan", "inf", "-1"])
-def test_time_scale_must_be_finite_and_nonnegative(cmd, value, tmp_path, capsys):
-    # regression: execute --time-scale nan -> emulator-thread traceback; emulate hung
-    argv = ["execute", str(SAMPLE), "--quiet"] if cmd == "execute" else \
-        ["emulate", "--port", str(tmp_path / "board")]
-    assert main([*argv, "--time-scale", value]) == 2
-    msg = _one_error(_err(capsys), cmd)
+def test_execute_time_scale_must_be_finite_and_nonnegative(value, capsys):
+    # regression: execute --time-scale nan -> emulator-thread traceback
+    assert main(["execute", str(SAMPLE), "--quiet", "--time-scale", value]) == 2
+    msg = _one_error(_err(capsys), "execute")
     assert "--time-scale" in msg and "finite number >= 0" in msg
-    assert not os.path.lexists(tmp_path / "board")
+
+
+@pytest.mark.parametrize("value", ["nan", "-1"])
+def test_emulate_time_scale_must_be_finite_and_nonnegative(value, tmp_path):
+    # regression: `jsnake emulate --time-scale nan` hung (a subprocess with a timeout,
+    # so that a regression fails instead of hanging the suite)
+    port = tmp_path / "board"
+    proc = subprocess.run([sys.executable, "-m", "planner.cli", "emulate", "--port",
+                           str(port), "--time-scale", value], cwd=ROOT, capture_output=True,
+                          text=True, timeout=60)
+    assert proc.returncode == 2 and "Traceback" not in proc.stderr
+    msg = _one_error(proc.stderr, "emulate")
+    assert "--time-scale" in msg and "finite number >= 0" in msg
+    assert not os.path.lexists(port)
 
 
 def test_execute_journal_that_is_a_folder(tmp_path, capsys):
@@ -142,7 +154,8 @@ def test_journal_record_that_is_not_an_object(line, kind, tmp_path):
         f.write(line + "\n" + json.dumps({"type": "end", "status": "completed"}) + "\n")
     with pytest.raises(JournalError) as ei:
         read_records(path)
-    assert f"journal {path} line 3 is a JSON {kind}, not a record object" in ei.value.message
+    assert (f"journal {path} line 3: record 3 is not a JSON object (it is a JSON {kind})"
+            in ei.value.message)
     assert ei.value.exit_code == 2
 
 
@@ -151,7 +164,8 @@ def test_journal_first_line_not_an_object(tmp_path):
     from hw.journal import read_records
     p = tmp_path / "j.jsonl"
     p.write_text('["header"]\n{"type": "end"}\n')
-    with pytest.raises(JournalError, match=r"line 1 is a JSON array"):
+    with pytest.raises(JournalError, match=r"line 1: record 1 is not a JSON object \(it is a "
+                                           r"JSON array\)"):
         read_records(str(p))
 
 

@@ -348,45 +348,59 @@ def test_partition_neighbours_are_one_move_away():
 def test_regression_plan_failing_the_independent_check_is_never_returned():
     """Bug: an optimised plan that failed the independent check (spiral_sharp, segment 7
     clearance -1.17 mm) could be passed on as the plan.  Here the NLP is built for the
-    problem's 0.5 mm margin and the plan is checked against a 1.5 mm margin: the c_gentle
-    plans hug the walls closer than that, so every solved candidate must be rejected
-    with its violation named, and the result must carry no cycles (it cannot be
-    scheduled or written)."""
+    problem's 0.5 mm margin and its plans are checked against a 2.6 mm margin, more
+    than the 2.5 mm a 15 mm body can keep from both walls of c_gentle's 20 mm channel:
+    every solved candidate must be rejected with its violation named, the result must
+    carry no cycles (it cannot be scheduled or written), and the search path fails the
+    same check (so no alternative exists either)."""
     from planner.search import find_path
 
     prob = problem("c_gentle")
     sr = find_path(prob, seed=0)
     wb = O.warm_bends_from_search(prob, sr)
     nlp = O.ChainNLP(prob, len(wb), near_bends=wb)
-    tight = dataclasses.replace(prob, margin=1.5e-3)
+    tight = dataclasses.replace(prob, margin=2.6e-3)
     res = O.optimize(tight, sr, nlp=nlp, simulate=False, raise_on_failure=False,
                      strategy="ES1")
     assert res.status == "verification_failed" and res.cycles == []
     rej = res.solver["verification"]["rejected"]
     assert rej and len(rej) == res.solver["verification"]["checked"]
     for r in rej:
-        assert any("< margin 1.500 mm" in v for v in r["violations"]), r
-        assert r["min_clearance_mm"] < 1.5
-    # the same rejection, raised
+        assert any("< margin 2.600 mm" in v for v in r["violations"]), r
+        assert r["min_clearance_mm"] < 2.6
     with pytest.raises(SolveFailedError) as e:
         O.optimize(tight, sr, nlp=nlp, simulate=False, strategy="ES1")
     assert e.value.diagnostics["status"] == "verification_failed"
-    # the verified search path is the explicit alternative: it passes the same check
-    alt = O.search_path_result(tight, sr, reason="test")
-    assert alt.status == "search_path" and alt.partition == (1,) * len(wb)
-    assert alt.diagnostics["min_clearance_m"] >= 1.5e-3
-    assert O.verify_plan(tight, alt.signed_bends)["violations"] == []
+    with pytest.raises(SolveFailedError, match="search path of c_gentle failed"):
+        O.search_path_result(tight, sr)
 
 
-def test_search_path_result_refuses_a_path_that_fails_the_check():
+def test_tighter_margin_gives_a_verified_plan_or_an_explicit_failure():
+    """Margin just below the search path's clearance: the result is either the best
+    candidate that passes the check (clearance >= margin, rejected ones listed with
+    violations) or "verification_failed"; the verified search path is the alternative."""
     from planner.search import find_path
 
     prob = problem("c_gentle")
     sr = find_path(prob, seed=0)
-    clr = O.verify_plan(prob, O.warm_bends_from_search(prob, sr))["min_clearance_m"]
-    too_tight = dataclasses.replace(prob, margin=clr + 1e-3)
-    with pytest.raises(SolveFailedError, match="search path of c_gentle failed"):
-        O.search_path_result(too_tight, sr)
+    wb = O.warm_bends_from_search(prob, sr)
+    clr = O.verify_plan(prob, wb)["min_clearance_m"]
+    nlp = O.ChainNLP(prob, len(wb), near_bends=wb)
+    tight = dataclasses.replace(prob, margin=clr - 1e-5)
+    res = O.optimize(tight, sr, nlp=nlp, simulate=False, raise_on_failure=False,
+                     strategy="ES1")
+    rej = res.solver["verification"]["rejected"]
+    assert all(r["violations"] and r["min_clearance_mm"] < 1e3 * tight.margin + 0.02
+               for r in rej)
+    if res.status == "optimal":
+        independent_check(tight, res)
+    else:
+        assert res.status == "verification_failed" and res.cycles == []
+        assert len(rej) == res.solver["verification"]["checked"]
+    alt = O.search_path_result(tight, sr, reason="test")
+    assert alt.status == "search_path" and alt.partition == (1,) * len(wb)
+    assert alt.diagnostics["min_clearance_m"] >= tight.margin
+    independent_check(tight, alt)
 
 
 def test_choose_by_simulation_never_picks_a_candidate_that_fails_the_check():

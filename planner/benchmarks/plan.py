@@ -193,6 +193,10 @@ def _cli_times(progress, repeats):
             rs = runs[label]
             progress(f"jsnake plan {name} [{label}]: {_med([r[0] for r in rs]):.2f} s")
             out.append((name, label, rs))
+    # the tendon-only baseline plan (its force core is much slower to evaluate)
+    rs = [_run_cli("c_gentle", ("--mode", "tdcr")) for _ in range(max(1, repeats // 2))]
+    progress(f"jsnake plan c_gentle --mode tdcr: {_med([r[0] for r in rs]):.2f} s")
+    out.append(("c_gentle", "--mode tdcr (default)", rs))
     return out
 
 

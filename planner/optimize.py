@@ -1552,9 +1552,10 @@ class SimPool:
     :func:`predict` called later with the same inputs waits for it and memoises it.
     ``workers`` defaults to ``JSNAKE_SIM_WORKERS`` or 1; with one worker (or no
     ``fork`` start method) nothing is queued and :func:`predict` simulates in the calling
-    process.  The default is 1 because on the project's shared 2-core machine two
-    workers did not shorten ``jsnake plan`` (median 2.34 s vs 2.18 s wall over 5
-    interleaved c_gentle runs each, +0.3 s CPU for the forks; ``bench/plan.md``).
+    process.  The default is 1: on the project's shared 2-core machine two workers
+    saved at most 0.1-0.2 s of ``jsnake plan`` wall time (none under load: median
+    2.34 s vs 2.18 s on c_gentle) for +0.3 s CPU taken from the other users
+    (``bench/plan.md``, row "2 simulation workers").
     A worker that fails is counted in ``PREDICT_STATS["pool_errors"]`` and its job
     re-run in the calling process.  The simulation is deterministic, so
     the pool changes no number, only the wall clock.  Use as a context manager

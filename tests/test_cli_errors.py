@@ -14,6 +14,7 @@ import sys
 from pathlib import Path
 
 import pytest
+from cli_helpers import one_error_line, stderr_without_traceback
 
 from planner.cli import main
 
@@ -34,17 +35,6 @@ def plan_file(tmp_path_factory) -> Path:
     return path
 
 
-def _err(capsys) -> str:
-    cap = capsys.readouterr()
-    assert "Traceback" not in cap.out + cap.err
-    return cap.err
-
-
-def _one_error(err: str, cmd: str) -> str:
-    """The single 'jsnake CMD: error: ...' paragraph of stderr."""
-    lines = [ln for ln in err.splitlines() if ln.startswith(f"jsnake {cmd}: error: ")]
-    assert len(lines) == 1, err
-    return lines[0]
 
 
 # --------------------------------------------------------------------------- plan inputs
@@ -52,7 +42,7 @@ def test_preview_plan_path_is_a_directory(tmp_path, capsys):
     # regression: said "plan file '/tmp/c/d' does not exist" for a folder
     out = tmp_path / "p.png"
     assert main(["preview", str(tmp_path), "-o", str(out), "--no-compare"]) == 2
-    msg = _one_error(_err(capsys), "preview")
+    msg = one_error_line(stderr_without_traceback(capsys), "preview")
     assert f"'{tmp_path}' is a folder" in msg and "jsnake plan" in msg
     assert not out.exists()
 
@@ -62,13 +52,13 @@ def test_preview_binary_plan_is_bad_input_not_a_traceback(tmp_path, capsys):
     bad = tmp_path / "garbage.json"
     bad.write_bytes(GARBAGE)
     assert main(["preview", str(bad), "-o", str(tmp_path / "p.png")]) == 2
-    msg = _one_error(_err(capsys), "preview")
+    msg = one_error_line(stderr_without_traceback(capsys), "preview")
     assert str(bad) in msg and "not a text (UTF-8) file" in msg and "byte 3 is 0x82" in msg
 
 
 def test_problem_file_given_where_a_plan_is_expected(tmp_path, capsys):
     assert main(["preview", str(C_GENTLE), "-o", str(tmp_path / "p.png")]) == 2
-    msg = _one_error(_err(capsys), "preview")
+    msg = one_error_line(stderr_without_traceback(capsys), "preview")
     assert "is a problem file, not a plan" in msg and f"jsnake plan {C_GENTLE}" in msg
 
 
@@ -80,7 +70,7 @@ def test_plan_with_nan_names_the_field(plan_file, tmp_path, capsys):
     bad.write_text(json.dumps(data))            # writes the bare NaN token
     out = tmp_path / "p.png"
     assert main(["preview", str(bad), "-o", str(out), "--no-compare"]) == 2
-    msg = _one_error(_err(capsys), "preview")
+    msg = one_error_line(stderr_without_traceback(capsys), "preview")
     assert "field 'duration_s' is NaN or infinite" in msg
     assert not out.exists()
 
@@ -96,7 +86,7 @@ def test_malformed_plan_names_the_field(plan_file, tmp_path, capsys, edit, field
     bad = tmp_path / "bad.json"
     bad.write_text(json.dumps(data))
     assert main(["preview", str(bad), "-o", str(tmp_path / "p.png"), "--no-compare"]) == 2
-    msg = _one_error(_err(capsys), "preview")
+    msg = one_error_line(stderr_without_traceback(capsys), "preview")
     assert str(bad) in msg and field in msg
 
 
@@ -106,7 +96,7 @@ def test_preview_output_under_a_file_is_refused_before_any_work(plan_file, tmp_p
     blocker = tmp_path / "blocker"
     blocker.write_text("keep me")
     assert main(["preview", str(plan_file), "-o", str(blocker / "x.png")]) == 2
-    msg = _one_error(_err(capsys), "preview")
+    msg = one_error_line(stderr_without_traceback(capsys), "preview")
     assert f"'{blocker}' is a file, not a folder" in msg and "-o" in msg
     assert blocker.read_text() == "keep me"
 
@@ -116,7 +106,7 @@ def test_preview_output_that_is_a_directory(plan_file, tmp_path, capsys):
     d = tmp_path / "out.png"
     d.mkdir()
     assert main(["preview", str(plan_file), "-o", str(d)]) == 2
-    assert "is a folder" in _one_error(_err(capsys), "preview")
+    assert "is a folder" in one_error_line(stderr_without_traceback(capsys), "preview")
     assert d.is_dir() and not any(d.iterdir())
 
 
@@ -125,18 +115,18 @@ def test_existing_output_survives_a_failed_preview(plan_file, tmp_path, capsys):
     out.write_bytes(b"previous image")
     for argv in (["--dpi", "0"], ["--animate", str(tmp_path / "a.mp4")], ["--frames", "0"]):
         assert main(["preview", str(plan_file), "-o", str(out), *argv]) == 2
-        assert argv[0] in _one_error(_err(capsys), "preview")
+        assert argv[0] in one_error_line(stderr_without_traceback(capsys), "preview")
     assert out.read_bytes() == b"previous image"
     assert sorted(p.name for p in tmp_path.iterdir()) == ["p.png"]   # no temp files
 
 
 def test_report_bad_journal_and_bad_output(tmp_path, capsys):
     assert main(["report", str(tmp_path), "-o", str(tmp_path / "r.png")]) == 2
-    assert "journal" in _one_error(_err(capsys), "report")
+    assert "journal" in one_error_line(stderr_without_traceback(capsys), "report")
     bad = tmp_path / "j.jsonl"
     bad.write_bytes(GARBAGE)
     assert main(["report", str(bad), "-o", str(tmp_path / "r.png")]) == 2
-    assert "not a text (UTF-8) file" in _one_error(_err(capsys), "report")
+    assert "not a text (UTF-8) file" in one_error_line(stderr_without_traceback(capsys), "report")
     assert not (tmp_path / "r.png").exists()
 
 
@@ -154,7 +144,7 @@ def test_run_rejects_bad_paths_and_numbers_before_any_work(tmp_path, capsys):
     ]
     for argv, want in cases:
         assert main(argv) == 2, argv
-        assert want in _one_error(_err(capsys), "run")
+        assert want in one_error_line(stderr_without_traceback(capsys), "run")
     assert blocker.read_text() == "keep me"
     assert sorted(p.name for p in tmp_path.iterdir()) == ["file.txt"]
 
@@ -194,7 +184,7 @@ def test_bench_out_dir_that_is_a_file(tmp_path, capsys):
     blocker = tmp_path / "bench"
     blocker.write_text("keep me")
     assert main(["bench", "mechanics", "--out-dir", str(blocker), "--quick"]) == 2
-    assert "--out-dir" in _one_error(_err(capsys), "bench")
+    assert "--out-dir" in one_error_line(stderr_without_traceback(capsys), "bench")
     assert blocker.read_text() == "keep me"
 
 
@@ -203,7 +193,7 @@ def test_check_directory_and_binary(tmp_path, capsys):
     bad = tmp_path / "g.toml"
     bad.write_bytes(GARBAGE)
     assert main(["check", str(tmp_path), str(bad)]) == 2
-    err = _err(capsys)
+    err = stderr_without_traceback(capsys)
     assert "is a directory" in err and "not a text (UTF-8) file" in err
 
 
@@ -219,7 +209,7 @@ def test_os_error_on_a_named_path_is_exit_2_without_traceback(tmp_path, capsys):
     # simulate --params FOLDER: the loader's IsADirectoryError used to escape as a traceback
     rc = main(["simulate", str(C_GENTLE), "--params", str(tmp_path)])
     assert rc == 2
-    assert str(tmp_path) in _one_error(_err(capsys), "simulate")
+    assert str(tmp_path) in one_error_line(stderr_without_traceback(capsys), "simulate")
 
 
 def test_subprocess_has_no_traceback(tmp_path):
@@ -235,10 +225,10 @@ def test_subprocess_has_no_traceback(tmp_path):
 
 def test_plan_given_where_a_problem_is_expected(plan_file, tmp_path, capsys):
     assert main(["check", str(plan_file)]) == 2
-    msg = _one_error(_err(capsys), "check")
+    msg = one_error_line(stderr_without_traceback(capsys), "check")
     assert "is a plan file, not a problem" in msg and f"jsnake check {C_GENTLE}" in msg
     assert main(["run", str(plan_file), "-o", str(tmp_path / "o")]) == 2
-    msg = _one_error(_err(capsys), "run")
+    msg = one_error_line(stderr_without_traceback(capsys), "run")
     assert "is a plan file, not a problem" in msg and f"jsnake execute {plan_file}" in msg
     assert not (tmp_path / "o").exists()
 
@@ -272,6 +262,6 @@ def test_report_journal_with_non_object_records(tmp_path, capsys):
     bad = tmp_path / "list.jsonl"
     bad.write_text("[1, 2, 3]\n")
     assert main(["report", str(bad), "-o", str(tmp_path / "r.png")]) == 2
-    msg = _one_error(_err(capsys), "report")
+    msg = one_error_line(stderr_without_traceback(capsys), "report")
     assert "record 1 is not a JSON object" in msg and str(bad) in msg
     assert not (tmp_path / "r.png").exists()

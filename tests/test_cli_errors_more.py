@@ -18,6 +18,7 @@ from pathlib import Path
 from types import SimpleNamespace
 
 import pytest
+from cli_helpers import one_error_line, stderr_without_traceback
 
 from planner.cli import main
 
@@ -52,17 +53,6 @@ def _nan(plan: dict) -> dict:
     return {**plan, "duration_s": math.nan}    # a field planfile.validate_plan skips
 
 
-def _err(capsys) -> str:
-    cap = capsys.readouterr()
-    assert "Traceback" not in cap.out + cap.err
-    return cap.err
-
-
-def _one_error(err: str, cmd: str) -> str:
-    """The single 'jsnake CMD: error: ...' paragraph of stderr."""
-    lines = [ln for ln in err.splitlines() if ln.startswith(f"jsnake {cmd}: error: ")]
-    assert len(lines) == 1, err
-    return lines[0]
 
 
 # --------------------------------------------------------------------------- execute
@@ -70,7 +60,7 @@ def test_execute_v99_plan_is_refused(plan_data, tmp_path, capsys):
     # regression: `jsnake execute v99.json --time-scale 0` executed 177 steps, exit 0
     p = _write(tmp_path, "v99.json", _v99(plan_data))
     assert main(["execute", str(p), "--time-scale", "0", "--quiet"]) == 2
-    msg = _one_error(_err(capsys), "execute")
+    msg = one_error_line(stderr_without_traceback(capsys), "execute")
     assert str(p) in msg and "field 'format'" in msg and "jsnake-plan/99" in msg
 
 
@@ -78,7 +68,7 @@ def test_execute_nan_plan_names_the_field(plan_data, tmp_path, capsys):
     # regression: a plan with "duration_s": NaN executed with exit 0
     p = _write(tmp_path, "nan.json", _nan(plan_data))
     assert main(["execute", str(p), "--time-scale", "0", "--quiet"]) == 2
-    msg = _one_error(_err(capsys), "execute")
+    msg = one_error_line(stderr_without_traceback(capsys), "execute")
     assert str(p) in msg and "field 'duration_s' is NaN or infinite" in msg
 
 
@@ -86,7 +76,7 @@ def test_execute_nan_in_a_bare_schedule_document(tmp_path, capsys):
     p = _write(tmp_path, "s.json", {"schedule": [{"op": "home"},
                                                  {"op": "dwell", "seconds": math.inf}]})
     assert main(["execute", str(p), "--time-scale", "0", "--quiet"]) == 2
-    msg = _one_error(_err(capsys), "execute")
+    msg = one_error_line(stderr_without_traceback(capsys), "execute")
     assert str(p) in msg and "schedule[1].seconds" in msg
 
 
@@ -94,7 +84,7 @@ def test_execute_binary_plan_is_not_a_traceback(tmp_path, capsys):
     p = tmp_path / "garbage.json"
     p.write_bytes(GARBAGE)
     assert main(["execute", str(p), "--quiet"]) == 2
-    msg = _one_error(_err(capsys), "execute")
+    msg = one_error_line(stderr_without_traceback(capsys), "execute")
     assert str(p) in msg and "not a text (UTF-8) file" in msg
 
 
@@ -102,7 +92,7 @@ def test_execute_binary_plan_is_not_a_traceback(tmp_path, capsys):
 def test_execute_time_scale_must_be_finite_and_nonnegative(value, capsys):
     # regression: execute --time-scale nan -> emulator-thread traceback
     assert main(["execute", str(SAMPLE), "--quiet", "--time-scale", value]) == 2
-    msg = _one_error(_err(capsys), "execute")
+    msg = one_error_line(stderr_without_traceback(capsys), "execute")
     assert "--time-scale" in msg and "finite number >= 0" in msg
 
 
@@ -115,7 +105,7 @@ def test_emulate_time_scale_must_be_finite_and_nonnegative(value, tmp_path):
                            str(port), "--time-scale", value], cwd=ROOT, capture_output=True,
                           text=True, timeout=60)
     assert proc.returncode == 2 and "Traceback" not in proc.stderr
-    msg = _one_error(proc.stderr, "emulate")
+    msg = one_error_line(proc.stderr, "emulate")
     assert "--time-scale" in msg and "finite number >= 0" in msg
     assert not os.path.lexists(port)
 
@@ -126,7 +116,7 @@ def test_execute_journal_that_is_a_folder(tmp_path, capsys):
     d.mkdir()
     assert main(["execute", str(SAMPLE), "--journal", str(d), "--time-scale", "0",
                  "--quiet"]) == 2
-    msg = _one_error(_err(capsys), "execute")
+    msg = one_error_line(stderr_without_traceback(capsys), "execute")
     assert f"--journal {d}: is a folder" in msg and "already exists" not in msg
     assert list(d.iterdir()) == []
 
@@ -173,7 +163,7 @@ def test_schedule_that_is_an_object_says_it_must_be_a_list(tmp_path, capsys):
     # regression: the message spoke of a missing 'schedule' key / Python type names
     p = _write(tmp_path, "s.json", {"schedule": {"op": "home"}})
     assert main(["execute", str(p), "--quiet"]) == 2
-    msg = _one_error(_err(capsys), "execute")
+    msg = one_error_line(stderr_without_traceback(capsys), "execute")
     assert str(p) in msg and "field 'schedule' is an object, expected a list" in msg
     assert "no 'schedule' key" not in msg and "dict" not in msg
 
@@ -183,7 +173,7 @@ def test_simulate_binary_json_is_not_a_text_file(tmp_path, capsys):
     p = tmp_path / "garbage.json"
     p.write_bytes(GARBAGE)
     assert main(["simulate", str(p)]) == 2
-    msg = _one_error(_err(capsys), "simulate")
+    msg = one_error_line(stderr_without_traceback(capsys), "simulate")
     assert str(p) in msg and "not a text (UTF-8) file" in msg and "byte 3 is 0x82" in msg
 
 
@@ -191,13 +181,13 @@ def test_simulate_binary_toml_is_not_a_text_file(tmp_path, capsys):
     p = tmp_path / "garbage.toml"
     p.write_bytes(GARBAGE)
     assert main(["simulate", str(p)]) == 2
-    msg = _one_error(_err(capsys), "simulate")
+    msg = one_error_line(stderr_without_traceback(capsys), "simulate")
     assert str(p) in msg and "not a text (UTF-8) file" in msg
 
 
 def test_simulate_params_folder(tmp_path, capsys):
     assert main(["simulate", str(C_GENTLE), "--params", str(tmp_path)]) == 2
-    msg = _one_error(_err(capsys), "simulate")
+    msg = one_error_line(stderr_without_traceback(capsys), "simulate")
     assert f"'{tmp_path}' is a folder, not a file" in msg and "--params" in msg
 
 
@@ -205,7 +195,7 @@ def test_simulate_folder_as_file(tmp_path, capsys):
     d = tmp_path / "plans.json"
     d.mkdir()
     assert main(["simulate", str(d)]) == 2
-    assert f"'{d}' is a folder" in _one_error(_err(capsys), "simulate")
+    assert f"'{d}' is a folder" in one_error_line(stderr_without_traceback(capsys), "simulate")
 
 
 @pytest.mark.parametrize("make, field", [(_v99, "field 'format'"),
@@ -214,7 +204,7 @@ def test_simulate_bad_plan_via_the_shared_loader(make, field, plan_data, tmp_pat
     # regression: simulate read v99 and NaN plans with exit 0
     p = _write(tmp_path, "p.json", make(plan_data))
     assert main(["simulate", str(p)]) == 2
-    msg = _one_error(_err(capsys), "simulate")
+    msg = one_error_line(stderr_without_traceback(capsys), "simulate")
     assert str(p) in msg and field in msg
 
 
@@ -223,7 +213,7 @@ def test_calibrate_report_only_output_folder(tmp_path, capsys):
     report = tmp_path / "r.md"
     assert main(["calibrate", "--report-only", "-o", str(tmp_path),
                  "--report", str(report)]) == 2
-    msg = _one_error(_err(capsys), "calibrate")
+    msg = one_error_line(stderr_without_traceback(capsys), "calibrate")
     assert f"'{tmp_path}' is a folder" in msg and "-o" in msg
     assert not report.exists()
 
@@ -231,7 +221,7 @@ def test_calibrate_report_only_output_folder(tmp_path, capsys):
 def test_calibrate_fit_output_folder_refused_before_fitting(tmp_path, capsys):
     report = tmp_path / "r.md"
     assert main(["calibrate", "-o", str(tmp_path), "--report", str(report)]) == 2
-    msg = _one_error(_err(capsys), "calibrate")
+    msg = one_error_line(stderr_without_traceback(capsys), "calibrate")
     assert f"-o {tmp_path}: is a folder" in msg
     assert "[calibrate] fitting" not in capsys.readouterr().err
     assert not report.exists()
@@ -241,7 +231,7 @@ def test_calibrate_fit_output_folder_refused_before_fitting(tmp_path, capsys):
 def test_calibrate_max_evals_must_be_positive(n, tmp_path, capsys):
     out, report = tmp_path / "p.json", tmp_path / "r.md"
     assert main(["calibrate", "--max-evals", n, "-o", str(out), "--report", str(report)]) == 2
-    msg = _one_error(_err(capsys), "calibrate")
+    msg = one_error_line(stderr_without_traceback(capsys), "calibrate")
     assert f"--max-evals is {n}, expected an integer >= 1" in msg
     assert not out.exists() and not report.exists()
 

@@ -26,11 +26,10 @@ from __future__ import annotations
 
 import json
 import math
-import os
-import tempfile
 from pathlib import Path
 
 from .errors import PlanFileError
+from .fileio import atomic_write_text
 
 FORMAT = "jsnake-plan/1"
 
@@ -59,21 +58,7 @@ def write_plan(path, plan: dict) -> Path:
     path = Path(path)
     validate_plan(plan, name=str(path))
     text = json.dumps(plan, indent=2, default=_json_default, allow_nan=False) + "\n"
-    directory = path.parent if str(path.parent) else Path(".")
-    directory.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=directory)
-    try:
-        with os.fdopen(fd, "w", encoding="utf-8") as fh:
-            fh.write(text)
-            fh.flush()
-            os.fsync(fh.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        try:
-            os.unlink(tmp)
-        except FileNotFoundError:
-            pass
-        raise
+    atomic_write_text(path, text)
     return path
 
 

@@ -70,8 +70,6 @@ def read_journal(path) -> JournalData:
         recs = read_records(str(path))
     except HwError as exc:
         raise BadInputError(str(getattr(exc, "message", exc))) from exc
-    except (AttributeError, TypeError):  # hw.journal expects dict records
-        recs = [None]
     bad = next((k for k, r in enumerate(recs) if not isinstance(r, dict)), None)
     if not recs or bad is not None or not str(recs[0].get("format", "")).startswith(
             "jsnake-journal/"):

@@ -47,6 +47,8 @@ from dataclasses import dataclass
 import casadi as ca
 import numpy as np
 
+from ..fileio import atomic_write_bytes
+
 #: Axial sample positions along each segment (fraction of pole-to-pole length).
 SAMPLE_T = (0.0, 0.5, 1.0)
 
@@ -376,11 +378,8 @@ def _build_so(src: str, so) -> bool:
             tmp_so = os.path.join(tmpd, "out.so")
             subprocess.run(["gcc", "-fPIC", "-shared", "-O1", cpath, "-o", tmp_so, "-lm"],
                            check=True, capture_output=True, timeout=300)
-            fd, part = tempfile.mkstemp(prefix=so.name, suffix=".part", dir=so.parent)
-            os.close(fd)
-            with open(tmp_so, "rb") as fi, open(part, "wb") as fo:
-                fo.write(fi.read())
-            os.replace(part, so)
+            with open(tmp_so, "rb") as fi:
+                atomic_write_bytes(so, fi.read())   # removes its temp file on failure
         return True
     except Exception:  # noqa: BLE001 - any compiler trouble: stay on the VM
         return False

@@ -161,13 +161,17 @@ class SolveRecord:
     reassignments: int = 0
     violations: list = field(default_factory=list)
     outer: int = 1
+    #: sequential models: (model merit, simulated/true merit, max bend step rad) of every
+    #: trial step of the trust-region loop (the model's agreement along the iterates)
+    trials: list = field(default_factory=list)
 
     def summary(self) -> dict:
         return {"partition": list(self.partition), "strategy": self.strategy,
                 "success": self.success, "status": self.status, "iterations": self.iterations,
                 "solve_time_s": self.solve_time_s, "objective": self.objective,
                 "force_peak_mN": self.force_peak_mN, "force_mean_mN": self.force_mean_mN,
-                "duration_s": self.duration_s, "total": self.total, "outer": self.outer}
+                "duration_s": self.duration_s, "total": self.total, "outer": self.outer,
+                "trials": [[float(a), float(b), float(c)] for a, b, c in self.trials]}
 
 
 @dataclass
@@ -523,6 +527,14 @@ class ForceModel:
     def values(self, bends, partition, strategy: str) -> np.ndarray:
         return np.zeros(0)
 
+    def set_context(self, partition, strategy: str) -> None:
+        """The partition and FJM order the next ``true_forces`` calls refer to
+        (:meth:`ChainNLP.solve` sets it; models whose force ignores them do nothing)."""
+
+    def screening_values(self, bends, partition, strategy: str) -> np.ndarray:
+        """Parameter values shared by the screening solves of many partitions."""
+        return self.values(bends, partition, strategy)
+
     def true_forces(self, bends):
         raise NotImplementedError
 
@@ -623,6 +635,169 @@ class MechanicsForceModel(ForceModel):
         return out[0].copy(), out[1]
 
 
+class SimulatedForceModel(MechanicsForceModel):
+    """The simulator's predicted wall force (``planner.mechanics.simulate``, the model the
+    plan reports), linearised by finite differences: the NLP's objective agrees with the
+    prediction it is judged by.
+
+    Why (measured, ``jsnake bench plan`` "Force-model agreement"): the CasADi force core
+    (:class:`MechanicsForceModel`) models one equilibrium per stage with every FJM
+    jammed at the planned bends; the simulator's peak comes from states it does not
+    model (advance sub-steps where the body slides along rails whose rest angles are
+    interpolated between world joints, the steer's under-bend and the slack spring-back
+    that set the jammed shape, the extension friction that straightens vented FJMs), so
+    the core predicted 0.3-2 % of the simulated peak and ranked candidates differently.
+
+    Model: per stage m (states whose deployed length ``ell`` lies in (m-1, m], slots) the
+    simulated peak contact force ``F_m`` (mN) and the time-weighted mean wall force, both
+    of the plan's own cycles (partition, tendon commands = the cycle's bends) and FJM
+    order; about the current bends ``b0`` the NLP carries ``F(b0) + J (b - b0)`` with
+    ``J`` from forward differences along one direction per cycle (all slots of a cycle
+    move together, which is the NLP's equal-bend constraint, so ``J`` is exact to first
+    order in the feasible subspace), step ``fd_step`` rad (towards the inside of the
+    bend limit).  :meth:`ChainNLP.solve`'s trust-region loop accepts a step only when
+    the *simulated* merit decreases (the simulator is the acceptance test).  Cost: one
+    simulation (~0.1 s, 12 slots) per cycle and linearisation.
+    """
+
+    name = "mechanics-simulation"
+    sequential = True
+    expandable = True
+    #: rad, forward-difference step of the sensitivities (the simulated peak is piecewise
+    #: smooth: contacts switch on and off at the sub-millimetre scale)
+    fd_step = math.radians(0.5)
+    #: rad, initial trust radius on every bend (the loop doubles or halves it)
+    trust = math.radians(3.0)
+    #: refinement budget: screened partitions refined and linearisations per refinement
+    #: (each linearisation costs one simulation per cycle; measured on s_sharp, the peak
+    #: fell 366 -> 244 mN in 4 linearisations, bench/plan.md)
+    refine_top = 1
+    max_outer = 6
+
+    def __init__(self, problem, mode: str = "fjm", n: int | None = None):
+        t0 = time.perf_counter()
+        self.problem = problem
+        self.mode = mode
+        self.n = int(n if n is not None else len(problem.reference_bends()))
+        self.K = min(self.n, problem.robot.segment_count)
+        self.lim = problem.bend_limit
+        self._ctx = (tuple([1] * self.n), "ES1")
+        self._cache: dict = {}
+        self._lin = None
+        self.stats = {"simulations": 0, "time_s": 0.0, "linearisations": 0}
+        self.build_time_s = time.perf_counter() - t0
+
+    def reset(self) -> None:
+        self._cache.clear()
+        self._lin = None
+        self.mu = type(self).mu
+
+    def simulate(self, bends, partition=None, strategy=None):
+        """(stage peaks (K,) mN, time-weighted mean wall force mN, Prediction) of the
+        plan with per-slot signed bends ``bends`` (n,) rad, ``partition`` and FJM order
+        ``strategy`` (default: the current context); memoised on the exact inputs."""
+        part, strat = self._ctx if partition is None else (tuple(partition), strategy)
+        b = np.asarray(bends, float).ravel()
+        key = (b.tobytes(), part, strat)
+        hit = self._cache.get(key)
+        if hit is not None:
+            return hit[0].copy(), hit[1], hit[2]
+        from . import mechanics
+        th, g = split_bends(b, 2)
+        order = (strategy_order(strat, self.problem.robot.fjm_count)
+                 if self.mode == "fjm" else ())
+        cycles = cycles_from_bends(b, part, 2, order)
+        t0 = time.perf_counter()
+        pred = mechanics.simulate(self.problem, th, g, cycles, mode=self.mode,
+                                  strategy=strat if self.mode == "fjm" else "ES1",
+                                  record_rects=False)
+        self.stats["simulations"] += 1
+        self.stats["time_s"] += time.perf_counter() - t0
+        sp = np.zeros(self.K)
+        for r in pred.steps:
+            m = min(max(int(math.ceil(r.ell - 1e-9)) - 1, 0), self.K - 1)
+            sp[m] = max(sp[m], r.peak_force)
+        out = (1e3 * sp, 1e3 * float(pred.metrics["mean_wall_force_n"]), pred)
+        if len(self._cache) >= 512:
+            self._cache.pop(next(iter(self._cache)))
+        self._cache[key] = out
+        return out[0].copy(), out[1], pred
+
+    #: linearisations by secant (Broyden) updates between two finite-difference ones
+    secant_updates = 0
+
+    def set_context(self, partition, strategy) -> None:
+        ctx = (tuple(int(k) for k in partition), str(strategy))
+        if ctx != self._ctx:
+            self._lin = None
+        self._ctx = ctx
+
+    def _secant(self, b, f, m) -> None:
+        """Broyden's update of the current linearisation with the simulated value at b:
+        ``J += (df - J s) s^T / (s^T s)``, s restricted to the cycle directions (a
+        point off the equal-bend subspace is ignored)."""
+        lin = self._lin
+        if lin is None:
+            return
+        b0, f0, m0, J, g, _age = lin
+        s = b - b0
+        ss = float(s @ s)
+        if ss < 1e-14:
+            return
+        J += np.outer(f - f0 - J @ s, s) / ss
+        g += (m - m0 - g @ s) * s / ss
+
+    def values(self, bends, partition, strategy):
+        self.set_context(partition, strategy)
+        b = np.asarray(bends, float).ravel()
+        f0, m0, _ = self.simulate(b)
+        K, n = self.K, self.n
+        lin = self._lin
+        if lin is not None and lin[5] < self.secant_updates:
+            # quasi-Newton: keep the (secant-updated) sensitivities, re-centre at b
+            _b, _f, _m, J, g, age = lin
+            self._lin = (b.copy(), f0, m0, J, g, age + (0 if np.array_equal(_b, b) else 1))
+            self.stats["secant_linearisations"] = self.stats.get("secant_linearisations",
+                                                                 0) + 1
+            return self._pack(f0, m0, J, g, b)
+        J = np.zeros((K, n))
+        g = np.zeros(n)
+        j = 0
+        for k in self._ctx[0]:
+            h = self.fd_step
+            if np.max(b[j:j + k]) + h > self.lim:
+                h = -h
+            bp = b.copy()
+            bp[j:j + k] += h
+            f1, m1, _ = self.simulate(bp)
+            # J @ (h * indicator of the cycle) = f1 - f0, spread evenly over its slots
+            J[:, j:j + k] = ((f1 - f0) / (h * k))[:, None]
+            g[j:j + k] = (m1 - m0) / (h * k)
+            j += k
+        self.stats["linearisations"] += 1
+        self._lin = (b.copy(), f0, m0, J, g, 0)
+        return self._pack(f0, m0, J, g, b)
+
+    def _pack(self, f0, m0, J, g, b):
+        # the parameter layout of MechanicsForceModel.build (N; 1e3 there converts to mN)
+        return np.concatenate([1e-3 * f0, 1e-3 * J.reshape(-1, order="F"), [1e-3 * m0],
+                               1e-3 * g, b, [self.mu]])
+
+    def screening_values(self, bends, partition, strategy):
+        """A zero force model centred at ``bends`` (only the proximal term): screening
+        solves find the feasible bends of each partition nearest the warm start, which
+        the simulation then scores (:meth:`ChainNLP.solve` ends with ``true_forces``)."""
+        b = np.asarray(bends, float).ravel()
+        K, n = self.K, self.n
+        return np.concatenate([np.zeros(K + K * n + 1 + n), b, [self.mu]])
+
+    def true_forces(self, bends):
+        b = np.asarray(bends, float).ravel()
+        f, m, _ = self.simulate(b)
+        self._secant(b, f, m)
+        return f, m
+
+
 class ClearanceForceModel(ForceModel):
     """Stand-in force model for problems the mechanics model cannot simulate (3D) or
     when its core is unavailable: a smooth wall-proximity penalty, NOT the mechanics.
@@ -659,21 +834,120 @@ class ClearanceForceModel(ForceModel):
 _MECH_CACHE: dict = {}
 
 
-def default_force_model(problem, mode: str = "fjm", n: int | None = None) -> ForceModel:
-    """The mechanics model's force (2D problems; cached per problem, mode and length),
-    else the clearance stand-in (3D: the mechanics model is planar)."""
-    if problem.dim != 2:
+#: force models by name (``optimize(force_model=...)``, ``jsnake plan --force-model``)
+FORCE_MODELS = ("simulation", "core", "clearance")
+
+
+def default_force_model(problem, mode: str = "fjm", n: int | None = None,
+                        kind: str = "simulation") -> ForceModel:
+    """The force model of the NLP: 2D problems the simulator's prediction linearised by
+    finite differences (``kind="simulation"``, :class:`SimulatedForceModel`, default) or
+    the CasADi force core (``"core"``, :class:`MechanicsForceModel`); cached per problem,
+    mode and length.  3D problems (the mechanics model is planar) and ``"clearance"``
+    get the clearance stand-in."""
+    if kind not in FORCE_MODELS:
+        raise BadInputError(f"unknown force model {kind!r}: use one of "
+                            f"{', '.join(FORCE_MODELS)}.")
+    if problem.dim != 2 or kind == "clearance":
         return ClearanceForceModel()
     n = int(n if n is not None else len(problem.reference_bends()))
-    key = (problem.sha256, problem.name, mode, n)
+    key = (problem.sha256, problem.name, mode, n, kind)
     if key not in _MECH_CACHE:
         try:
-            _MECH_CACHE[key] = MechanicsForceModel(problem, mode, n)
+            cls = SimulatedForceModel if kind == "simulation" else MechanicsForceModel
+            _MECH_CACHE[key] = cls(problem, mode, n)
         except Exception as exc:  # noqa: BLE001 - reported in the plan, never silent
             fm = ClearanceForceModel()
             fm.fallback_reason = f"mechanics force core unavailable: {type(exc).__name__}: {exc}"
             return fm
     return _MECH_CACHE[key]
+
+
+def _ranks(x) -> np.ndarray:
+    x = np.asarray(x, float)
+    order = np.argsort(x, kind="stable")
+    r = np.empty(len(x))
+    r[order] = np.arange(len(x))
+    for v in np.unique(x):            # ties share their mean rank
+        m = x == v
+        r[m] = r[m].mean()
+    return r
+
+
+def spearman(a, b) -> float:
+    """Spearman rank correlation of two (k,) samples (NaN if either is constant)."""
+    ra, rb = _ranks(a), _ranks(b)
+    if np.std(ra) == 0 or np.std(rb) == 0:
+        return float("nan")
+    return float(np.corrcoef(ra, rb)[0, 1])
+
+
+def model_agreement(problem, mode: str = "fjm", *, steps_deg=(1.0, 3.0), n_dirs: int = 3,
+                    seed: int = 0, partitions=None) -> dict:
+    """How well the NLP's force objective tracks the simulator (2D problems).
+
+    About the problem's reference bends (one segment per cycle, ES1) the
+    :class:`SimulatedForceModel` linearisation ``F0 + J d`` (the model the NLP minimises
+    inside its trust region) and the CasADi force core (:class:`MechanicsForceModel`) are
+    compared with ``planner.mechanics.simulate`` at ``n_dirs`` random unit directions
+    (seeded) scaled to every step in ``steps_deg`` (deg, max-norm; bends clipped to the
+    limit), and on ``partitions`` (default: the DP candidates of the reference bends) at
+    the reference bends averaged over each cycle.
+
+    Returns dict: ``points`` [{kind, step_deg | partition, sim_mN, lin_mN, core_mN}]
+    (peak wall force, mN), ``lin_ratio`` (lin / sim per perturbed point),
+    ``core_ratio`` (core / sim, all points), ``spearman_lin``, ``spearman_core``
+    (over the perturbed points), ``spearman_core_partitions`` (over the partitions;
+    the NLP scores partitions by the simulation itself, rank correlation 1).
+    """
+    if problem.dim != 2:
+        raise BadInputError("model_agreement needs a 2D problem (the mechanics model is "
+                            "planar).")
+    ref = np.asarray(problem.reference_bends(), float)
+    n = ref.shape[0]
+    sim = SimulatedForceModel(problem, mode, n)
+    core = MechanicsForceModel(problem, mode, n)
+    part1 = tuple([1] * n)
+    v = sim.values(ref, part1, "ES1")
+    K = sim.K
+    f0 = 1e3 * v[:K]
+    J = 1e3 * v[K:K + K * n].reshape(K, n, order="F")
+    rng = np.random.default_rng(seed)
+    lim = problem.bend_limit
+    pts = []
+    for step in steps_deg:
+        for _ in range(n_dirs):
+            d = rng.normal(size=n)
+            d *= math.radians(step) / np.max(np.abs(d))
+            b = np.clip(ref + d, -lim, lim)
+            f, _m = sim.true_forces(b)
+            lin = float(np.max(f0 + J @ (b - ref)))
+            cf, _cm = core.true_forces(b)
+            pts.append({"kind": "perturbed", "step_deg": float(step), "sim_mN": float(f.max()),
+                        "lin_mN": max(lin, 0.0), "core_mN": float(cf.max())})
+    if partitions is None:
+        partitions = candidate_partitions([ref], 4)
+    for part in partitions:
+        b = ChainNLP.project_bends(ref, part, lim)
+        sim.set_context(part, "ES1")
+        f, _m = sim.true_forces(b)
+        cf, _cm = core.true_forces(b)
+        pts.append({"kind": "partition", "partition": list(part), "sim_mN": float(f.max()),
+                    "core_mN": float(cf.max())})
+    per = [p for p in pts if p["kind"] == "perturbed"]
+    prt = [p for p in pts if p["kind"] == "partition"]
+    s_ = np.array([p["sim_mN"] for p in per])
+    return {
+        "problem": problem.name, "mode": mode, "points": pts,
+        "lin_ratio": [p["lin_mN"] / max(p["sim_mN"], 1e-9) for p in per],
+        "core_ratio": [p["core_mN"] / max(p["sim_mN"], 1e-9) for p in pts],
+        "spearman_lin": spearman([p["lin_mN"] for p in per], s_),
+        "spearman_core": spearman([p["core_mN"] for p in per], s_),
+        "spearman_core_partitions": spearman([p["core_mN"] for p in prt],
+                                             [p["sim_mN"] for p in prt]) if len(prt) > 2
+        else float("nan"),
+        "simulations": sim.stats["simulations"],
+    }
 
 
 # =========================================================================== the NLP
@@ -902,17 +1176,24 @@ class ChainNLP:
 
     def project(self, bends, partition) -> np.ndarray:
         """Bends averaged over each cycle of ``partition`` (the warm start's projection)."""
-        b = np.asarray(bends, float).reshape(self.n, -1)
+        return self.project_bends(bends, partition, self.lim, self.dim)
+
+    @staticmethod
+    def project_bends(bends, partition, lim: float, dim: int = 2) -> np.ndarray:
+        """Per-slot bends (2D (n,), 3D (n, 2), rad) averaged over each cycle of
+        ``partition`` and scaled into the bend limit ``lim`` (rad)."""
+        b = np.asarray(bends, float)
+        n = b.shape[0]
+        b = b.reshape(n, -1)
         out = np.empty_like(b)
         j = 0
         for k in partition:
             out[j:j + k] = b[j:j + k].mean(axis=0)
             j += k
-        lim = self.lim
         nrm = np.linalg.norm(out, axis=1)
         scale = np.where(nrm > lim, lim / np.maximum(nrm, 1e-30), 1.0)
         out = out * scale[:, None]
-        return out[:, 0] if self.dim == 2 else out
+        return out[:, 0] if dim == 2 else out
 
     def solve(self, partition, strategy: str = "ES1", warm_bends=None, *, x0=None,
               max_reassign: int = 4, max_outer: int = 10, trust: float = math.radians(1.0),
@@ -938,6 +1219,7 @@ class ChainNLP:
             x[: self.nxv - 1] = self.initial_x(self.project(self.bends_of(x), partition))[:-1]
             warm = True
         fm = self.force_model
+        fm.set_context(partition, strategy)
         seq = fm.sequential
         b0 = self.bends_of(x)
         fpar = fm.values(b0, partition, strategy) if fparams is None else np.asarray(fparams)
@@ -947,6 +1229,7 @@ class ChainNLP:
         rounds = 0
         status = "not run"
         success = False
+        trust = getattr(fm, "trust", trust)
         delta = float(trust) if seq else None
         merit = None
         start_feasible = True
@@ -963,7 +1246,12 @@ class ChainNLP:
             # force costs 4-160 ms per evaluation)
             merit = self._true_merit(x, P_reg, fpar) if start_feasible else float("nan")
         outer_done = 0
+        relin = False
+        trials: list = []     # (model merit, true merit, step rad) of every trial step
         for _outer in range(max_outer if seq else 1):
+            if relin:
+                fpar = fm.values(b0, partition, strategy)
+                relin = False
             outer_done += 1
             x_try = x.copy()
             P_t, lb_t, ub_t, key_t = P_reg, lb, ub, key
@@ -1005,6 +1293,8 @@ class ChainNLP:
             b_new = self.bends_of(x_try)
             new_merit = self._true_merit(x_try, P_t, None)
             step = float(np.max(np.abs(b_new - b0))) if b_new.size else 0.0
+            if fparams is None or _outer > 0:   # a real linearisation (not screening)
+                trials.append((pred, new_merit, step))
             pred_red = merit - pred
             act_red = merit - new_merit
             if not start_feasible or (act_red >= 0.1 * max(pred_red, 0.0)
@@ -1020,11 +1310,15 @@ class ChainNLP:
                         delta = min(2 * delta, self.lim)
                 if not restored and (pred_red < self.tol_merit or step < 1e-5):
                     break
-                fpar = fm.values(b0, partition, strategy)
+                relin = True      # re-linearise at the accepted point (if a step follows)
             else:
                 fm.mu *= 4.0
                 delta *= 0.5
-                fpar = np.concatenate([np.ravel(fpar)[:-1], [fm.mu]])
+                if getattr(fm, "secant_updates", 0):
+                    # the rejected point's simulation updated the sensitivities (secant)
+                    relin = True
+                else:
+                    fpar = np.concatenate([np.ravel(fpar)[:-1], [fm.mu]])
                 if delta < 1e-5 or pred_red < self.tol_merit:
                     break
         p = np.concatenate([P_reg.reshape(-1, order="F"), np.ravel(fpar)])
@@ -1046,7 +1340,7 @@ class ChainNLP:
                            status=status, iterations=iters, solve_time_s=t_total, objective=obj,
                            force_peak_mN=peak, force_mean_mN=float(mean), duration_s=dur,
                            total=total, x=x, reassignments=rounds, violations=viol,
-                           outer=outer_done)
+                           outer=outer_done, trials=trials)
 
     #: initial proximal weight (mN/rad^2) and merit tolerance (mN) of the sequential loop
     mu0 = 3e3
@@ -1074,6 +1368,19 @@ class ChainNLP:
                 j = int(np.argmax(v))
                 out.append(f"{name}[{j}] violated by {v[j]:.3g} (NLP units)")
         return out
+
+
+def _agreement_summary(records) -> dict:
+    """Model merit vs true (simulated) merit over every trust-region trial step."""
+    tr = [(a, b) for r in records for a, b, _s in r.trials if b > 0 and math.isfinite(b)]
+    if not tr:
+        return {"trials": 0}
+    ratio = np.array([a / b for a, b in tr])
+    return {"trials": len(tr), "median_ratio": float(np.median(ratio)),
+            "ratios": [round(float(x), 4) for x in ratio],
+            "within_1_5": float(np.mean((ratio <= 1.5) & (ratio >= 1 / 1.5))),
+            "spearman": spearman([a for a, _ in tr], [b for _, b in tr]) if len(tr) > 2
+            else float("nan")}
 
 
 # =========================================================================== partitions
@@ -1292,7 +1599,8 @@ def optimize(problem, search_result=None, mode: str = "fjm", solver: str = "ipop
              weights: Weights | None = None, force_model: ForceModel | None = None,
              solver_options: dict | None = None, warm_bends=None, simulate: bool = True,
              raise_on_failure: bool = True, progress=None, nlp: ChainNLP | None = None,
-             refine_top: int = 2, local_rounds: int | None = None) -> OptimizeResult:
+             refine_top: int | None = None, local_rounds: int | None = None,
+             max_outer: int | None = None) -> OptimizeResult:
     """Optimise bends, cycle partition and FJM order of a plan (module docstring).
 
     Parameters
@@ -1309,7 +1617,10 @@ def optimize(problem, search_result=None, mode: str = "fjm", solver: str = "ipop
         of partitions.
     max_cycle_segments : most slots one cycle may advance (the freed head is
         cantilevered on a released FJM; default 4, the paper's Fig. 3 D).
-    refine_top : how many screened partitions get the full trust-region refinement.
+    refine_top : how many screened partitions get the full trust-region refinement
+        (default: the force model's ``refine_top``, else 2).
+    max_outer : linearisations per refinement (default: the force model's
+        ``max_outer``, else 10).
     local_rounds : rounds of the partition local search after the DP (default 1 in
         2D, 0 in 3D).
     weights, force_model, solver_options : see :class:`Weights`, :class:`ForceModel`.
@@ -1370,7 +1681,7 @@ def optimize(problem, search_result=None, mode: str = "fjm", solver: str = "ipop
     fm = nlp.force_model
     # stage 1: screen every candidate partition (for a sequential force model with one
     # linearisation about the warm start, shared by all candidates)
-    fpar0 = fm.values(warm_bends, cands[0], first) if fm.sequential else None
+    fpar0 = fm.screening_values(warm_bends, cands[0], first) if fm.sequential else None
     screened: list[SolveRecord] = []
     for i, part in enumerate(cands):
         # warm start from the previous candidate's solution (projected onto this
@@ -1398,9 +1709,13 @@ def optimize(problem, search_result=None, mode: str = "fjm", solver: str = "ipop
             f"{list(best.partition)}")
     # stage 2: refine the best few with the full trust-region loop
     refined: list[SolveRecord] = []
+    if refine_top is None:
+        refine_top = getattr(fm, "refine_top", 2)
+    if max_outer is None:
+        max_outer = getattr(fm, "max_outer", 10)
     if fm.sequential:
         for rec0 in screened[: max(1, int(refine_top))]:
-            rec = nlp.solve(rec0.partition, first, x0=rec0.x)
+            rec = nlp.solve(rec0.partition, first, x0=rec0.x, max_outer=max_outer)
             records.append(rec)
             if rec.success:
                 refined.append(rec)
@@ -1425,7 +1740,10 @@ def optimize(problem, search_result=None, mode: str = "fjm", solver: str = "ipop
         "n_solves": len(records), "n_candidates": len(cands),
         "solve_time_total_s": float(sum(r.solve_time_s for r in records)),
         "candidates": [r.summary() for r in records],
+        "model_agreement": _agreement_summary(records),
     }
+    if hasattr(fm, "stats"):
+        solver_info["force_model_stats"] = dict(fm.stats)
     if best is None:
         last = records[-1]
         diag = {"status": last.status, "iterations": last.iterations,

@@ -1196,7 +1196,8 @@ class ChainNLP:
         return out[:, 0] if dim == 2 else out
 
     def solve(self, partition, strategy: str = "ES1", warm_bends=None, *, x0=None,
-              max_reassign: int = 4, max_outer: int = 10, trust: float = math.radians(1.0),
+              max_reassign: int = 4, max_outer: int | None = None,
+              trust: float = math.radians(1.0),
               fparams=None) -> SolveRecord:
         """Solve for one partition and strategy.
 
@@ -1219,6 +1220,8 @@ class ChainNLP:
             x[: self.nxv - 1] = self.initial_x(self.project(self.bends_of(x), partition))[:-1]
             warm = True
         fm = self.force_model
+        if max_outer is None:
+            max_outer = getattr(fm, "max_outer", 10)
         fm.set_context(partition, strategy)
         seq = fm.sequential
         b0 = self.bends_of(x)

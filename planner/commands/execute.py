@@ -42,13 +42,14 @@ def register(sub) -> None:
     p.set_defaults(func=run)
 
 
-def board_table_for_plan(path: str):
+def board_table_for_plan(path: str, data=None):
     """The emulated board's axis table for the robot a plan was compiled for
     (``planner.schedule.board_table`` of the plan's ``robot``), or the prototype's
-    (``hw.commands.PROTOTYPE_AXES``) for a bare schedule or a plan without a robot."""
+    (``hw.commands.PROTOTYPE_AXES``) for a bare schedule or a plan without a robot.
+    ``data``: the file's JSON if the caller already loaded it (``_load_json``)."""
     from hw.commands import PROTOTYPE_AXES
 
-    data = _load_json(path)
+    data = _load_json(path) if data is None else data
     if not isinstance(data, dict) or not isinstance(data.get("robot"), dict):
         return PROTOTYPE_AXES
     from ..robot import RobotSpec
@@ -56,11 +57,12 @@ def board_table_for_plan(path: str):
     return board_table(RobotSpec.from_mm_dict(data["robot"], file=path))
 
 
-def _planner_interlocks(path: str, schedule, table) -> None:
+def _planner_interlocks(path: str, schedule, table, data=None) -> None:
     """For a plan with a ``robot``: ``planner.schedule.check_interlocks`` (the board's
     interlocks, per-cycle head-bend rule included, plus the planner's payout rule) on
-    the board's own table, before anything moves.  Raises BadInputError (exit 2)."""
-    data = _load_json(path)
+    the board's own table, before anything moves.  Raises BadInputError (exit 2).
+    ``data``: the file's JSON if the caller already loaded it."""
+    data = _load_json(path) if data is None else data
     if not isinstance(data, dict) or not isinstance(data.get("robot"), dict):
         return
     from ..errors import InterlockError
@@ -116,12 +118,13 @@ def check_time_scale(value: float, flag: str = "--time-scale") -> float:
     return value
 
 
-def read_schedule(path: str):
-    """The schedule of a plan file (the 'schedule' key) or of a bare command list."""
+def read_schedule(path: str, data=None):
+    """The schedule of a plan file (the 'schedule' key) or of a bare command list.
+    ``data``: the file's JSON if the caller already loaded it (``_load_json``)."""
     from hw.commands import schedule_from_json
     from hw.errors import ScheduleError
 
-    data = _load_json(path)
+    data = _load_json(path) if data is None else data
     try:
         return schedule_from_json(data)
     except ScheduleError as exc:
@@ -155,7 +158,8 @@ def run(args) -> int:
     from hw.emulator import Emulator
     from hw.errors import HwError, InterlockViolation
 
-    schedule = read_schedule(args.plan)
+    data = _load_json(args.plan)       # read and checked once for all uses below
+    schedule = read_schedule(args.plan, data)
     if args.resume and not args.journal:
         raise BadInputError("--resume needs --journal FILE (the journal of the execution to "
                             "continue).")
@@ -177,7 +181,7 @@ def run(args) -> int:
     try:
         if args.port is None:
             emu = Emulator(time_scale=args.time_scale, faults=args.faults,
-                           table=board_table_for_plan(args.plan))
+                           table=board_table_for_plan(args.plan, data))
             port = emu.start()
             print(f"jsnake execute: built-in emulator on {port} (time scale "
                   f"{args.time_scale:g})", file=sys.stderr)
@@ -192,7 +196,7 @@ def run(args) -> int:
         printer = None if args.quiet else _ProgressPrinter()
         try:
             # nothing has moved yet: a refused plan leaves the board as it was
-            _planner_interlocks(args.plan, schedule, drv.table)
+            _planner_interlocks(args.plan, schedule, drv.table, data)
             res = drv.execute(schedule, journal_path=args.journal, resume=args.resume,
                               accept_reset=args.accept_reset,
                               progress=printer)

@@ -464,7 +464,8 @@ def summary_table(outcomes: list[Outcome]) -> str:
     def f(v, fmt="{:.0f}"):
         return "–" if v is None else fmt.format(v)
     rows = ["| problem | status | cycles | on robot (min) | emulated (s) | time scale | "
-            "peak FJM (mN) | peak tendon-only (mN) | measured peak (mN) |",
+            "ring peak FJM (mN) | ring peak, same plan tendon-only (mN) | "
+            "measured ring peak (mN) |",
             "|---|---|---|---|---|---|---|---|---|"]
     for o in outcomes:
         rows.append(f"| {o.problem} | {o.status} | {f(o.cycles)} | "

@@ -32,29 +32,43 @@ Formulation
   bends, through constraints ``b_{j+1} - b_j = 0`` between slots of the same
   cycle (free otherwise).  A partition only changes constraint bounds, so one
   built solver serves every candidate partition.
-* **Objective**: the mechanics model's predicted wall force over the execution
-  (:class:`MechanicsForceModel`, ``planner.mechanics.casadi_force_terms``: per stage
-  of the insertion the smooth peak contact force, plus the mean; the peak enters
-  through an epigraph variable), a friction cost on bends above the gentle 10 deg
-  when sharp bends are allowed, and the execution time (fewer cycles = fewer jam
-  switches), which is constant for a partition and enters the discrete choice.
-  The force core embeds a Newton rootfinder per stage; its exact Hessian costs
-  ~90 ms per evaluation (12 slots), so the NLP carries its first-order model about
-  the current bends with a proximal term and a trust region on every bend, and
-  :meth:`ChainNLP.solve` re-linearises at each accepted step (a step is accepted
-  only if the *true* force merit decreases).  The geometry stays exact.
+* **Objective**: the mechanics model's predicted wall force over the execution, i.e.
+  ``planner.mechanics.simulate``'s prediction of the plan itself (its cycles, tendon
+  commands and FJM order): per stage (deployed length) the simulated peak contact
+  force and the time-weighted mean (:class:`SimulatedForceModel`; the peak enters
+  through an epigraph variable), a friction cost on bends above the gentle 10 deg when
+  sharp bends are allowed, and the execution time (fewer cycles = fewer jam switches),
+  constant for a partition, in the discrete choice.  The simulation is numpy code (a
+  CasADi callback would be 10-20x slower and still non-smooth), so the NLP carries its
+  first-order model about the current bends (forward differences along one direction
+  per cycle, 0.5 deg) with a proximal term and a trust region on every bend, and
+  :meth:`ChainNLP.solve` re-linearises at each accepted step; a step is accepted only
+  if the *simulated* merit decreases.  The geometry stays exact CasADi.  Measured
+  (``jsnake bench plan``, "Force-model agreement"): the linearisation is within
+  x1.5 of the simulation for 0.5 deg steps on every 2D channel (0.68-1.21), while at
+  1-3 deg a step can press the body into a ring and the simulated force jumps up to
+  100x (the trust region rejects such steps); the CasADi force core
+  (:class:`MechanicsForceModel`, ``--force-model core``: one equilibrium per stage with
+  every FJM jammed at the planned bends) predicted 0-11 % of the simulated peak and
+  ranked partitions differently, because the simulated force is carried by states it
+  does not model (advance sub-steps along the interpolated rails, the steer's
+  under-bend, the extension friction).  Cost: one simulation (~0.1 s for 12 slots) per
+  cycle and linearisation; 40-70 simulations per optimisation.
   3D problems (the mechanics model is planar) use :class:`ClearanceForceModel`,
   a smooth wall-proximity stand-in, and say so in the plan.
 * **Discrete choices**: candidate partitions from a segmented-least-squares DP over
   the designed bends at several cycle prices (plus one slot per cycle), then a
   first-improvement local search (merge / split / shift one slot between
-  neighbouring cycles; ``local_rounds``), all screened with one linearisation
-  shared by all (each a warm-started NLP); the best two are refined.
+  neighbouring cycles; ``local_rounds``), each screened by a warm-started NLP (the
+  feasible bends of that partition nearest the warm start: the force model is zero
+  there) and scored by its simulation; the best one is refined
+  (``SimulatedForceModel.refine_top``).  The warm start is the search path or the
+  designed centre line, whichever the simulation predicts lower.
   ``partitions="exhaustive"`` enumerates every composition.  Measured on S-sharp
-  (``bench/plan.md``): the DP alone (3 candidates) is far from the exhaustive
-  optimum (1490 candidates, ~2 orders of magnitude slower); the local search
-  closes part of the gap at ~20 more solves.  The CasADi core cannot see the FJM
-  order or how one tendon command steers several joints, so
+  under the CasADi core (session 1, ``bench/plan.md`` history): the DP alone (3
+  candidates) is far from the exhaustive optimum (1490 candidates); the local
+  search closes part of the gap at ~20 more solves.  The refinement keeps the FJM
+  order fixed (ES1, its sensitivities would cost 4x the simulations), so
   :func:`choose_by_simulation` decides between the refined candidates (and the naive
   plan) and among ES1..ES4 with the full simulation
   (``planner.mechanics.simulate``): exact enumeration of 4 orders, cheaper and
@@ -1648,6 +1662,20 @@ def optimize(problem, search_result=None, mode: str = "fjm", solver: str = "ipop
         nlp = ChainNLP(problem, n, mode=mode, solver=solver, solver_options=solver_options,
                        force_model=force_model, weights=weights, near_bends=warm_bends)
     nlp.force_model.reset()       # the same answer as in a fresh process
+    warm_source = "search" if search_result is not None else "given"
+    fm0 = nlp.force_model
+    if isinstance(fm0, SimulatedForceModel) and mode in ("fjm", "tdcr"):
+        # the search path or the designed centre line (when it is a valid plan), whichever
+        # the simulation predicts lower (one segment per cycle): 2 simulations
+        rc = reference_candidate(problem, like=warm_bends)
+        if rc is not None and not np.array_equal(rc[1], warm_bends):
+            s0 = "ES1" if strategy is None else str(strategy).upper()
+            fs, ms, _ = fm0.simulate(warm_bends, rc[0], s0)
+            fr, mr, _ = fm0.simulate(rc[1], rc[0], s0)
+            if fr.max() + 0.5 * mr < fs.max() + 0.5 * ms:
+                warm_bends = np.asarray(rc[1], float)
+                warm_source = "reference"
+        say(f"warm start: {warm_source} bends")
     say(f"NLP built: {n} slots, {nlp.nxv} variables, {nlp.ng} constraints, "
         f"{nlp.build_time_s * 1e3:.0f} ms")
     kmax = max(1, int(max_cycle_segments))
@@ -1744,6 +1772,7 @@ def optimize(problem, search_result=None, mode: str = "fjm", solver: str = "ipop
         "solve_time_total_s": float(sum(r.solve_time_s for r in records)),
         "candidates": [r.summary() for r in records],
         "model_agreement": _agreement_summary(records),
+        "warm_start": warm_source,
     }
     if hasattr(fm, "stats"):
         solver_info["force_model_stats"] = dict(fm.stats)

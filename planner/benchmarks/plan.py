@@ -100,6 +100,12 @@ def _plans(progress, repeats):
         naive_dur = S.schedule_duration(S.compile_schedule(prob, th, g, cyc), prob.robot)
         sr = find_path(prob, seed=0)
         times, solve_t, build_t, res = [], [], [], None
+        tdcr_opt = (float("nan"), float("nan"))
+        if prob.dim == 2:
+            # the tendon-only baseline optimised too (jsnake plan --mode tdcr)
+            rt = O.choose_by_simulation(prob, O.optimize(prob, sr, mode="tdcr",
+                                                         simulate=False))
+            tdcr_opt = _peak_mean(rt.predicted)
         for _ in range(repeats):
             t0 = time.perf_counter()
             res = O.optimize(prob, sr, simulate=False)
@@ -118,6 +124,10 @@ def _plans(progress, repeats):
                      else (float("nan"), float("nan")),
                      "source": res.solver.get("chosen_source", "nlp"),
                      "opt": _peak_mean(res.predicted), "tdcr": _peak_mean(tdcr_pred),
+                     "tdcr_opt": tdcr_opt,
+                     "agreement": res.solver.get("model_agreement", {}),
+                     "warm": res.solver.get("warm_start", ""),
+                     "sims": res.solver.get("force_model_stats", {}).get("simulations"),
                      "nlp_peak": res.objective["force_peak_mN"],
                      "naive_cycles": len(cyc), "cycles": len(res.cycles),
                      "partition": list(res.partition), "strategy": res.strategy,
@@ -131,9 +141,6 @@ def _plans(progress, repeats):
 #: ``jsnake plan`` configurations timed in fresh processes: label -> (extra args, env)
 CLI_CONFIGS = (
     ("default", (), {}),
-    ("2 simulation workers (JSNAKE_SIM_WORKERS=2)", (), {"JSNAKE_SIM_WORKERS": "2"}),
-    ("no bytecode cache (as this sandbox runs: every module compiled at start)", (),
-     {"PYTHONDONTWRITEBYTECODE": "1", "PYTHONPYCACHEPREFIX": "<fresh>"}),
 )
 
 
@@ -208,17 +215,21 @@ def _solvers(progress):
     ref = prob.reference_bends()
     rows = []
     models = [O.ClearanceForceModel()]
-    mech = O.default_force_model(prob, "fjm")
-    if mech.name != models[0].name:
-        models.append(mech)
+    for kind in ("core", "simulation"):
+        mech = O.default_force_model(prob, "fjm", kind=kind)
+        if mech.name != models[0].name:
+            models.append(mech)
     for fm in models:
         fm_name = fm.name
+        # the simulation model: one solve of 2 linearisations (~1.3 s each)
+        reps, outer = (1, 2) if fm.name == "mechanics-simulation" else (3, None)
         for solver in ("ipopt", "feasiblesqpmethod", "sqpmethod"):
             try:
                 nlp = O.ChainNLP(prob, len(ref), solver=solver, force_model=fm)
                 ts, rec = [], None
-                for _ in range(3):
-                    rec = nlp.solve((1,) * len(ref), "ES1", ref)
+                for _ in range(reps):
+                    fm.reset()
+                    rec = nlp.solve((1,) * len(ref), "ES1", ref, max_outer=outer)
                     ts.append(rec.solve_time_s)
                 rows.append((fm_name, solver, rec.status, rec.iterations, _med(ts),
                              rec.objective))
@@ -237,11 +248,11 @@ def _partitions(progress, quick):
     ref = prob.reference_bends()
     nlp = O.ChainNLP(prob, len(ref))
     fm = nlp.force_model
-    fpar = fm.values(ref, (1,) * len(ref), "ES1") if fm.sequential else None
+    fpar = fm.screening_values(ref, (1,) * len(ref), "ES1") if fm.sequential else None
     out = {}
-    for label, cands in (("DP candidates", O.candidate_partitions([ref], 4)),
-                         ("exhaustive (parts <= 4)",
-                          O.all_partitions(len(ref), 4)[: 200 if quick else None])):
+    # exhaustive enumeration (1490 compositions) is not run: each candidate costs one
+    # simulation (~0.1 s) under the simulation force model
+    for label, cands in (("DP candidates", O.candidate_partitions([ref], 4)),):
         t0 = time.perf_counter()
         recs = [nlp.solve(p, "ES1", ref, max_outer=1, fparams=fpar) for p in cands]
         dt = time.perf_counter() - t0
@@ -256,6 +267,24 @@ def _partitions(progress, quick):
             out["DP + local search (merge/split neighbours)"] = (
                 len(cands) + n_ls, dt + time.perf_counter() - t0, best2)
     return out
+
+
+def _agreement(progress):
+    import glob
+
+    from planner import optimize as O
+    from planner.problem import load_problem
+
+    rows = []
+    for path in sorted(glob.glob(str(ROOT / "problems" / "*.toml"))):
+        prob = load_problem(path)
+        if prob.dim != 2:
+            continue
+        a = O.model_agreement(prob, steps_deg=(0.5, 1.0, 3.0), n_dirs=3)
+        rows.append(a)
+        progress(f"agreement {prob.name}: core/sim median "
+                 f"{_med(a['core_ratio']):.3f}, lin/sim {np.round(a['lin_ratio'], 2)}")
+    return rows
 
 
 def _scaling(progress, sizes):
@@ -288,13 +317,18 @@ def run(args, progress) -> str:
     from planner import optimize as O
     from planner.problem import load_problem
     probe = O.default_force_model(load_problem(ROOT / "problems" / "c_gentle.toml"), "fjm")
-    fm_note = ("the 2D problems use the mechanics model's CasADi force core"
-               if probe.name == "mechanics" else
+    fm_note = ("the 2D problems minimise the simulator's prediction "
+               "(`planner.mechanics.simulate`, linearised by finite differences inside a "
+               "trust region whose acceptance test is the simulation: "
+               "`SimulatedForceModel`)"
+               if probe.name == "mechanics-simulation" else
                f"WARNING: the mechanics force core was unavailable ({probe.fallback_reason}); "
                "the 2D rows used the clearance stand-in")
     progress(fm_note)
+    reps = 1          # an optimisation costs 40-70 simulations under the simulation model
+    agree = _agreement(progress)
     plans = _plans(progress, reps)
-    cli_reps = 1 if quick else 5
+    cli_reps = 1 if quick else 3
     cli = _cli_times(progress, cli_reps)
     solvers = _solvers(progress)
     parts = _partitions(progress, quick)
@@ -314,10 +348,15 @@ def run(args, progress) -> str:
          "'best NLP' is the best NLP candidate under the simulation; 'chosen' is the "
          "plan after the discrete choices by simulation, in which the naive plan competes "
          "(source = nlp or reference).", "",
+         "'tendon-only' = the naive path as a TDCR; 'tendon-only opt.' = the optimised "
+         "tendon-only plan (`jsnake plan --mode tdcr`: the same NLP and simulation in "
+         "tendon-only mode).  c_sharp and s_gentle are evaluation-only scenarios (their "
+         "Table II rows are withheld; nothing is tuned on them).", "",
          "| problem | naive peak / mean | best NLP peak / mean | NLP / naive | "
          "chosen peak / mean (source) | tendon-only peak | tendon-only / chosen | "
+         "tendon-only opt. peak | tendon-only opt. / chosen | "
          "cycles naive -> chosen (partition) | strategy | duration naive -> chosen (ratio) |",
-         "|---|---|---|---|---|---|---|---|---|---|"]
+         "|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for r in plans:
         npk, nmn = r["naive"]
         opk, omn = r["opt"]
@@ -325,23 +364,62 @@ def run(args, progress) -> str:
         tr = tpk / opk if opk and math.isfinite(opk) and opk > 0 else float("nan")
         bpk, bmn = r["nlp_sim"]
         ratio = bpk / npk if npk and math.isfinite(npk) and npk > 0 else float("nan")
+        tor = (r["tdcr_opt"][0] / opk if math.isfinite(opk) and opk > 0
+               else float("nan"))
         opt_cell = (f"{_fmt(opk)} / {_fmt(omn)} ({r['source']})" if math.isfinite(opk) else
                     f"n/a (NLP stand-in {_fmt(r['nlp_peak'])})")
         L.append(f"| {r['name']} | {_fmt(npk)} / {_fmt(nmn)} | {_fmt(bpk)} / {_fmt(bmn)} | "
                  f"{_fmt(ratio, 2)} | {opt_cell} | {_fmt(tpk)} | {_fmt(tr, 1)} | "
+                 f"{_fmt(r['tdcr_opt'][0])} | "
+                 f"{_fmt(tor, 1)} | "
                  f"{r['naive_cycles']} -> {r['cycles']} "
                  f"{r['partition']} | {r['strategy']} | {r['naive_dur']:.0f} -> {r['dur']:.0f} "
                  f"({r['dur'] / r['naive_dur']:.2f}) |")
+    L += ["", "## Force-model agreement (the NLP's objective vs `simulate`)", "",
+          "About each 2D problem's reference bends (one segment per cycle, ES1): the peak "
+          "wall force of the CasADi force core (`--force-model core`, the NLP's objective "
+          "before this change) and of the simulation model's linearisation (what the NLP "
+          "minimises inside its trust region) against `simulate`'s peak, at 3 random "
+          "directions (seed 0) of max-norm 0.5, 1 and 3 deg (perturbed bends are not "
+          "checked against the walls: some press the body into a ring, where the simulated "
+          "force jumps), and at the DP partitions of the reference bends.  Ratios are "
+          "model / simulation; Spearman rank correlations over the 9 perturbed points and "
+          "over the partitions.  'Iterates' = every trial step of the plan's trust-region "
+          "refinement (model merit / simulated merit; rejected steps included).", "",
+          "| problem | core / sim median [min-max] | core Spearman (points / partitions) | "
+          "lin / sim 0.5 deg | lin / sim 1 deg | lin / sim 3 deg | lin Spearman | "
+          "iterates: trials, within x1.5, median ratio |",
+          "|---|---|---|---|---|---|---|---|"]
+    itr = {r["name"]: r.get("agreement", {}) for r in plans}
+    for a in agree:
+        cr = a["core_ratio"]
+        lr = np.asarray(a["lin_ratio"])
+        st_ = [p["step_deg"] for p in a["points"] if p["kind"] == "perturbed"]
+
+        def cell(step, lr=lr, st_=st_):
+            v = [x for x, s_ in zip(lr, st_, strict=True) if s_ == step]
+            return " ".join(f"{x:.2f}" for x in v) if v else "n/a"
+        it = itr.get(a["problem"], {})
+        itc = (f"{it.get('trials', 0)}, {_fmt(100 * it.get('within_1_5', float('nan')), 0)} %, "
+               f"{_fmt(it.get('median_ratio', float('nan')), 2)}") if it else "n/a"
+        lo, hi = _spread(cr)
+        L.append(f"| {a['problem']} | {_med(cr):.3f} [{lo:.3f}-{hi:.3f}] | "
+                 f"{_fmt(a['spearman_core'], 2)} / {_fmt(a['spearman_core_partitions'], 2)} | "
+                 f"{cell(0.5)} | {cell(1.0)} | {cell(3.0)} | {_fmt(a['spearman_lin'], 2)} | "
+                 f"{itc} |")
     L += ["", "## Solve times", "",
-          "| problem | force model | NLP build ms | chosen solve ms | optimise total ms | "
-          "solves | strategy simulations ms |", "|---|---|---|---|---|---|---|"]
+          "| problem | force model | warm start | NLP build ms | chosen solve ms | "
+          "optimise total ms | solves | simulations in optimise | strategy simulations ms |",
+          "|---|---|---|---|---|---|---|---|---|"]
     for r in plans:
         lo, hi = _spread(r["solve"])
         tlo, thi = _spread(r["opt_time"])
-        L.append(f"| {r['name']} | {r['force_model']} | {_med(r['build']) * 1e3:.0f} | "
+        L.append(f"| {r['name']} | {r['force_model']} | {r['warm'] or 'n/a'} | "
+                 f"{_med(r['build']) * 1e3:.0f} | "
                  f"{_med(r['solve']) * 1e3:.0f} [{lo * 1e3:.0f}-{hi * 1e3:.0f}] | "
                  f"{_med(r['opt_time']) * 1e3:.0f} [{tlo * 1e3:.0f}-{thi * 1e3:.0f}] | "
-                 f"{r['n_solves']} | {r['sim_time'] * 1e3:.0f} |")
+                 f"{r['n_solves']} | {r['sims'] if r['sims'] is not None else 'n/a'} | "
+                 f"{r['sim_time'] * 1e3:.0f} |")
     L += ["", f"Whole `jsnake plan FILE -o plan.json` in a fresh process ({cli_reps} "
           "interleaved runs per row; start-up, search, optimise, the simulations of the "
           "discrete choices and of both modes, schedule, write; a run that printed no "
@@ -365,8 +443,12 @@ def run(args, progress) -> str:
     for fm, solver, st, it, t, obj in solvers:
         L.append(f"| {fm} | {solver} | {st} | {it} | {_fmt(t * 1e3, 0)} | {_fmt(obj, 3)} |")
     L += ["", "## Discrete choices", "", "Cycle partition (s_sharp, cycles of at most 4 "
-          "segments, each candidate one NLP with the force linearised at the reference; "
-          "total = force objective + 0.1 mN/s x duration):", "",
+          "segments, each candidate one screening NLP (feasible bends nearest the "
+          "reference) scored by its simulation; total = peak + 0.5 mean (mN) + 0.1 mN/s x "
+          "duration).  Exhaustive enumeration (1490 compositions) is not run under the "
+          "simulation model (one simulation, ~0.1 s, per candidate); the previous "
+          "measurement under the CasADi core found the DP + local search within 7 % of "
+          "the exhaustive optimum at 1.5 % of its solves.", "",
           "| candidates | number | time s | best partition | best total |", "|---|---|---|---|---|"]
     for label, (num, dt, best) in parts.items():
         L.append(f"| {label} | {num} | {dt:.1f} | "

@@ -146,6 +146,13 @@ def _optimize_arguments(p) -> None:
                         "sqpmethod)")
     p.add_argument("--solver-option", action="append", default=[], metavar="KEY=VALUE",
                    help="option for the NLP solver, e.g. ipopt.max_iter=50 (repeatable)")
+    p.add_argument("--force-model", choices=["simulation", "core", "clearance"],
+                   default="simulation",
+                   help="the NLP's wall-force objective (2D problems): the simulator's "
+                        "prediction linearised by finite differences (simulation, default), "
+                        "the CasADi force core (core: fast, but it disagrees with the "
+                        "simulation, bench/plan.md) or the clearance stand-in; 3D problems "
+                        "always use the clearance stand-in")
     p.add_argument("--max-cycle-segments", type=int, default=4,
                    help="most segments one FTL cycle may advance (default 4)")
     p.add_argument("--partitions", choices=["dp", "single", "exhaustive"], default="dp",
@@ -203,8 +210,11 @@ def _optimise_and_predict(ctx, O, strategy, opts, policy):
     a = ctx.args
     progress(f"optimise: bends and cycles ({a.solver}, mode {a.mode})")
     failure = None
+    kind = getattr(a, "force_model", "simulation")
+    fmodel = O.default_force_model(ctx.problem, a.mode, len(ctx.search.bends), kind=kind)
     try:
         res = O.optimize(ctx.problem, ctx.search, mode=a.mode, solver=a.solver,
+                         force_model=fmodel,
                          strategy=strategy or "ES1", partitions=a.partitions,
                          max_cycle_segments=a.max_cycle_segments, simulate=False,
                          solver_options=opts or None, progress=progress,

@@ -95,6 +95,7 @@ Formulation
 
 from __future__ import annotations
 
+import copy
 import dataclasses
 import math
 import time
@@ -649,6 +650,97 @@ class MechanicsForceModel(ForceModel):
         return out[0].copy(), out[1]
 
 
+def _stage_summary(records, K: int):
+    """(stage peaks (K,) mN, time-weighted mean wall force mN) of simulation records, as
+    ``planner.mechanics.simulate`` aggregates them (stage m: ``ell`` in (m-1, m])."""
+    sp = np.zeros(K)
+    for r in records:
+        m = min(max(int(math.ceil(r.ell - 1e-9)) - 1, 0), K - 1)
+        sp[m] = max(sp[m], r.peak_force)
+    mean = float(np.average([r.wall_force for r in records],
+                            weights=[max(r.duration, 1e-6) for r in records]))
+    return 1e3 * sp, 1e3 * mean
+
+
+class CheckpointedSimulation:
+    """Re-simulate a plan from the start of cycle c (finite differences of the simulation).
+
+    The states before cycle c do not depend on cycle c's bends, so a perturbation of
+    cycle c only needs cycles c.. again.  :meth:`base` runs the simulator
+    (:class:`planner.mechanics.ftl.FtlSimulator`, set up as ``planner.mechanics.simulate``
+    sets it up) and keeps a copy of it at the start of every cycle (taken when ``run``
+    sets ``cycle_index``); :meth:`resume` continues a copy with other cycles.  The copies
+    share the model, environment, spec and parameters (read-only).  The result must equal
+    ``simulate``'s: :class:`SimulatedForceModel` checks the base run against it and stops
+    using checkpoints if they ever differ (``stats["checkpoint_mismatch"]``).
+    """
+
+    def __init__(self, problem, mode: str, params=None):
+        from .mechanics import Env, load_params
+        self.problem = problem
+        self.mode = mode
+        self.params = params or load_params()
+        self.env = Env.from_problem(problem)
+        self.spec = problem.robot
+        self.snaps: list = []
+        self.records: list = []
+
+    def _sim(self, signed, cycles):
+        from .mechanics.ftl import FtlSimulator
+
+        class _Snapshotting(FtlSimulator):
+            snaps = None
+
+            @property
+            def cycle_index(self):
+                return self._ci
+
+            @cycle_index.setter
+            def cycle_index(self, v):
+                if v >= 0 and self.snaps is not None:
+                    self.snaps.append((len(self.records), self._copy()))
+                self._ci = v
+
+            def _copy(self):
+                recs, snaps = self.records, self.snaps
+                self.records, self.snaps = [], None
+                memo = {id(o): o for o in (self.model, self.env, self.env.rings, self.spec,
+                                           self.params)}
+                try:
+                    return copy.deepcopy(self, memo)
+                finally:
+                    self.records, self.snaps = recs, snaps
+
+        sim = _Snapshotting(self.spec, self.env, np.asarray(signed, float), cycles,
+                            self.mode, self.params, record_rects=False)
+        if getattr(self.problem, "paper", None):
+            sim.tube_extra = self.params.paper_rig_clearance
+        return sim
+
+    def base(self, signed, cycles) -> list:
+        """Run the whole plan (signed bends (n,) rad, cycles), keeping the checkpoints;
+        returns the state records."""
+        sim = self._sim(signed, cycles)
+        sim.snaps = []
+        self.records = sim.run()
+        self.snaps = sim.snaps
+        return self.records
+
+    def resume(self, c: int, signed, cycles) -> list:
+        """Records of the plan whose cycles from ``c`` on are ``cycles[c:]`` (the ones
+        before must equal :meth:`base`'s), from the checkpoint of cycle ``c`` (used once)."""
+        n_before, sim = self.snaps[c]
+        self.snaps[c] = (n_before, None)
+        if sim is None:
+            raise RuntimeError(f"checkpoint {c} was used already")
+        sim.cycles = list(cycles[c:])
+        sim.path = np.asarray(signed, float)
+        sim.records = []
+        recs = sim.run()
+        # run() starts with a re-solve of the checkpoint's state ("start"): drop it
+        return self.records[:n_before] + recs[1:]
+
+
 class SimulatedForceModel(MechanicsForceModel):
     """The simulator's predicted wall force (``planner.mechanics.simulate``, the model the
     plan reports), linearised by finite differences: the NLP's objective agrees with the
@@ -687,6 +779,8 @@ class SimulatedForceModel(MechanicsForceModel):
     #: fell 366 -> 244 mN in 4 linearisations, bench/plan.md)
     refine_top = 1
     max_outer = 6
+    #: refine the best partition from the other warm start too (search path / centre line)
+    second_start = True
 
     def __init__(self, problem, mode: str = "fjm", n: int | None = None):
         t0 = time.perf_counter()
@@ -777,13 +871,21 @@ class SimulatedForceModel(MechanicsForceModel):
         J = np.zeros((K, n))
         g = np.zeros(n)
         j = 0
-        for k in self._ctx[0]:
+        ck = self._checkpointed(b, f0, m0)
+        for c, k in enumerate(self._ctx[0]):
             h = self.fd_step
             if np.max(b[j:j + k]) + h > self.lim:
                 h = -h
             bp = b.copy()
             bp[j:j + k] += h
-            f1, m1, _ = self.simulate(bp)
+            if ck is not None:
+                # only cycles c.. are simulated again (the states before do not change)
+                t0 = time.perf_counter()
+                f1, m1 = _stage_summary(ck.resume(c, bp, self._cycles(bp)), K)
+                self.stats["resumed"] = self.stats.get("resumed", 0) + 1
+                self.stats["time_s"] += time.perf_counter() - t0
+            else:
+                f1, m1, _ = self.simulate(bp)
             # J @ (h * indicator of the cycle) = f1 - f0, spread evenly over its slots
             J[:, j:j + k] = ((f1 - f0) / (h * k))[:, None]
             g[j:j + k] = (m1 - m0) / (h * k)
@@ -796,6 +898,34 @@ class SimulatedForceModel(MechanicsForceModel):
         # the parameter layout of MechanicsForceModel.build (N; 1e3 there converts to mN)
         return np.concatenate([1e-3 * f0, 1e-3 * J.reshape(-1, order="F"), [1e-3 * m0],
                                1e-3 * g, b, [self.mu]])
+
+    #: finite differences from checkpoints (:class:`CheckpointedSimulation`); switched
+    #: off for good if a base run ever differs from ``simulate`` (rel. 1e-6)
+    use_checkpoints = True
+
+    def _cycles(self, b):
+        part, strat = self._ctx
+        order = (strategy_order(strat, self.problem.robot.fjm_count)
+                 if self.mode == "fjm" else ())
+        return cycles_from_bends(b, part, 2, order)
+
+    def _checkpointed(self, b, f0, m0):
+        """A :class:`CheckpointedSimulation` whose base run at ``b`` matched ``simulate``
+        (peaks ``f0`` mN, mean ``m0`` mN), or None (then every difference is a full
+        simulation)."""
+        if not self.use_checkpoints:
+            return None
+        t0 = time.perf_counter()
+        ck = CheckpointedSimulation(self.problem, self.mode)
+        fb, mb = _stage_summary(ck.base(b, self._cycles(b)), self.K)
+        self.stats["time_s"] += time.perf_counter() - t0
+        self.stats["checkpoint_bases"] = self.stats.get("checkpoint_bases", 0) + 1
+        if (np.max(np.abs(fb - f0)) > 1e-6 * max(1.0, float(np.max(f0)))
+                or abs(mb - m0) > 1e-6 * max(1.0, m0)):
+            self.use_checkpoints = False          # never silently: counted and reported
+            self.stats["checkpoint_mismatch"] = self.stats.get("checkpoint_mismatch", 0) + 1
+            return None
+        return ck
 
     def screening_values(self, bends, partition, strategy):
         """A zero force model centred at ``bends`` (only the proximal term): screening
@@ -1664,15 +1794,20 @@ def optimize(problem, search_result=None, mode: str = "fjm", solver: str = "ipop
     nlp.force_model.reset()       # the same answer as in a fresh process
     warm_source = "search" if search_result is not None else "given"
     fm0 = nlp.force_model
+    other_start = None
     if isinstance(fm0, SimulatedForceModel) and mode in ("fjm", "tdcr"):
         # the search path or the designed centre line (when it is a valid plan), whichever
-        # the simulation predicts lower (one segment per cycle): 2 simulations
+        # the simulation predicts lower (one segment per cycle): 2 simulations; the other
+        # one is a second start of the refinement (the simulated force is rugged: on
+        # s_sharp the lower start refined to 320 mN, the other to 244 mN)
         rc = reference_candidate(problem, like=warm_bends)
         if rc is not None and not np.array_equal(rc[1], warm_bends):
             s0 = "ES1" if strategy is None else str(strategy).upper()
             fs, ms, _ = fm0.simulate(warm_bends, rc[0], s0)
             fr, mr, _ = fm0.simulate(rc[1], rc[0], s0)
+            other_start = ("reference", np.asarray(rc[1], float))
             if fr.max() + 0.5 * mr < fs.max() + 0.5 * ms:
+                other_start = (warm_source, warm_bends)
                 warm_bends = np.asarray(rc[1], float)
                 warm_source = "reference"
         say(f"warm start: {warm_source} bends")
@@ -1710,53 +1845,70 @@ def optimize(problem, search_result=None, mode: str = "fjm", solver: str = "ipop
     first = strategies[0]
     records: list[SolveRecord] = []
     fm = nlp.force_model
-    # stage 1: screen every candidate partition (for a sequential force model with one
-    # linearisation about the warm start, shared by all candidates)
-    fpar0 = fm.screening_values(warm_bends, cands[0], first) if fm.sequential else None
-    screened: list[SolveRecord] = []
-    for i, part in enumerate(cands):
-        # warm start from the previous candidate's solution (projected onto this
-        # partition): a few iterations instead of a cold start
-        prev = screened[-1].x if screened else None
-        rec = nlp.solve(part, first, warm_bends if prev is None else None, x0=prev,
-                        max_outer=1, fparams=fpar0)
-        records.append(rec)
-        if rec.success:
-            screened.append(rec)
-        if progress and (i < 10 or i == len(cands) - 1 or i % 50 == 0):
-            say(f"optimise: candidate {i + 1}/{len(cands)} {list(part)} {rec.status}: "
-                f"model peak {rec.force_peak_mN:.1f} mN, {rec.solve_time_s * 1e3:.0f} ms")
-    screened.sort(key=lambda r: r.total)
-    best: SolveRecord | None = screened[0] if screened else None
-    if local_rounds is None:      # 3D solves cost ~10x more and use the stand-in model
-        local_rounds = 1 if problem.dim == 2 else 0
-    if best is not None and local_rounds > 0 and partitions == "dp":
-        seen = {r.partition: r for r in records}
-        best, n_ls = local_partition_search(nlp, best, seen, first, kmax, fpar0,
-                                            rounds=local_rounds, progress=progress)
-        records.extend(r for r in seen.values() if r not in records)
-        screened = sorted([r for r in seen.values() if r.success], key=lambda r: r.total)
-        say(f"local search over partitions: {n_ls} more candidates, best "
-            f"{list(best.partition)}")
-    # stage 2: refine the best few with the full trust-region loop
-    refined: list[SolveRecord] = []
     if refine_top is None:
         refine_top = getattr(fm, "refine_top", 2)
     if max_outer is None:
         max_outer = getattr(fm, "max_outer", 10)
-    if fm.sequential:
-        for rec0 in screened[: max(1, int(refine_top))]:
-            rec = nlp.solve(rec0.partition, first, x0=rec0.x, max_outer=max_outer)
+    if local_rounds is None:      # 3D solves cost ~10x more and use the stand-in model
+        local_rounds = 1 if problem.dim == 2 else 0
+
+    def explore(wb, label):
+        """Screen the candidate partitions from warm start ``wb`` (+ local search), then
+        refine the best ``refine_top``; returns (best, refined)."""
+        # stage 1: screen every candidate partition (for a sequential force model with
+        # one parameter set about the warm start, shared by all candidates)
+        fpar0 = fm.screening_values(wb, cands[0], first) if fm.sequential else None
+        screened: list[SolveRecord] = []
+        mine: list[SolveRecord] = []
+        for i, part in enumerate(cands):
+            # warm start from the previous candidate's solution (projected onto this
+            # partition): a few iterations instead of a cold start
+            prev = screened[-1].x if screened else None
+            rec = nlp.solve(part, first, wb if prev is None else None, x0=prev,
+                            max_outer=1, fparams=fpar0)
             records.append(rec)
+            mine.append(rec)
             if rec.success:
-                refined.append(rec)
-            if rec.success and rec.total < best.total:
-                best = rec
-        if best is not None:
-            say(f"refined the best {min(len(screened), refine_top)} partition(s): "
-                f"{len(best.partition)} cycles, peak {best.force_peak_mN:.1f} mN")
-    else:
-        refined = screened[: max(1, int(refine_top))]
+                screened.append(rec)
+            if progress and (i < 10 or i == len(cands) - 1 or i % 50 == 0):
+                say(f"optimise ({label} start): candidate {i + 1}/{len(cands)} {list(part)} "
+                    f"{rec.status}: model peak {rec.force_peak_mN:.1f} mN, "
+                    f"{rec.solve_time_s * 1e3:.0f} ms")
+        screened.sort(key=lambda r: r.total)
+        best = screened[0] if screened else None
+        if best is not None and local_rounds > 0 and partitions == "dp":
+            seen = {r.partition: r for r in mine}
+            best, n_ls = local_partition_search(nlp, best, seen, first, kmax, fpar0,
+                                                rounds=local_rounds, progress=progress)
+            records.extend(r for r in seen.values() if r not in records)
+            screened = sorted([r for r in seen.values() if r.success], key=lambda r: r.total)
+            say(f"local search over partitions: {n_ls} more candidates, best "
+                f"{list(best.partition)}")
+        # stage 2: refine the best few with the full trust-region loop
+        refined: list[SolveRecord] = []
+        if fm.sequential:
+            for rec0 in screened[: max(1, int(refine_top))]:
+                rec = nlp.solve(rec0.partition, first, x0=rec0.x, max_outer=max_outer)
+                records.append(rec)
+                if rec.success:
+                    refined.append(rec)
+                if rec.success and rec.total < best.total:
+                    best = rec
+            if best is not None:
+                say(f"refined the best {min(len(screened), refine_top)} partition(s) "
+                    f"({label} start): {len(best.partition)} cycles, peak "
+                    f"{best.force_peak_mN:.1f} mN")
+        else:
+            refined = screened[: max(1, int(refine_top))]
+        return best, refined
+
+    best, refined = explore(warm_bends, warm_source)
+    if other_start is not None and getattr(fm, "second_start", False):
+        best2, refined2 = explore(other_start[1], other_start[0])
+        refined = refined + refined2
+        if best2 is not None and (best is None or best2.total < best.total):
+            best = best2
+            warm_source = other_start[0]
     if best is not None and len(strategies) > 1 and fm.depends_on_strategy:
         for s in strategies[1:]:
             rec = nlp.solve(best.partition, s, x0=best.x)

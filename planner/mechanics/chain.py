@@ -263,14 +263,33 @@ class ChainModel:
             self._num = _NumericFns(self)
         return self._num
 
-    def solve(self, z0: np.ndarray, p: np.ndarray, tol: float = 1e-9, max_iter: int = 80):
+    def solve(self, z0: np.ndarray, p: np.ndarray, tol: float = 1e-9, max_iter: int = 80,
+              reference: bool = False):
         """Damped Newton on the equilibrium equations from ``z0`` (numeric, same graph).
 
-        Returns ``(z (n+2,), max |residual|)``; the residual's units are N m (joint
-        moments) and N (tendon tensions)."""
+        ``z0`` (n+2,) start, ``p`` (layout.size,) packed parameters.  Returns ``(z (n+2,),
+        max |residual|)``; the residual's units are N m (joint moments) and N (tendon
+        tensions).  Algorithm (docs/mechanics.md, "Numerics"): capped full Newton steps
+        (at most 5 deg per joint), a shift of the joint block when a step would go uphill
+        in energy, the best iterate kept; Levenberg-Marquardt from it if that does not
+        reach ``tol``.
+
+        The fast path runs the whole loop in the model's compiled C library (one call, no
+        Python round trips; same algorithm, LU with partial pivoting and a Jacobi
+        eigenvalue instead of LAPACK's); ``reference=True`` (or no compiled library yet)
+        runs the plain Python loop, on CasADi's VM with ``reference=True``."""
         num = self._numeric()
+        if not reference:
+            out = num.newton(z0, p, tol, max_iter)
+            if out is not None:
+                return out
+        return self._solve_py(num.resjac_vm if reference else num.resjac, z0, p, tol,
+                              max_iter)
+
+    def _solve_py(self, resjac, z0, p, tol, max_iter):
+        """The Python reference of :meth:`solve` (``resjac(z, p) -> (r, J)``)."""
         z = np.array(z0, float)
-        r, J = num.resjac(z, p)
+        r, J = resjac(z, p)
         nr = float(np.max(np.abs(r)))
         best = (z.copy(), nr)
         # 1) capped full Newton steps (non-monotone: contact kinks make the residual rise
@@ -298,7 +317,7 @@ class ChainModel:
             if big > 0.087:             # at most 5 deg per joint per step
                 dz *= 0.087 / big
             z = z + dz
-            r, J = num.resjac(z, p)
+            r, J = resjac(z, p)
             nr = float(np.max(np.abs(r)))
             if np.isfinite(nr) and nr < best[1]:
                 best = (z.copy(), nr)
@@ -306,7 +325,7 @@ class ChainModel:
             return best
         # 2) Levenberg-Marquardt from the best iterate (monotone in the 2-norm, robust)
         z, nr = best
-        r, J = num.resjac(z, p)
+        r, J = resjac(z, p)
         n2 = float(r @ r)
         lam = 1e-6 * float(np.trace(J.T @ J)) / len(z) + 1e-30
         for _ in range(max_iter):
@@ -318,7 +337,7 @@ class ChainModel:
             for _lm in range(25):
                 dz = np.linalg.solve(JtJ + lam * np.eye(len(z)), -g)
                 zt = z + dz
-                rt, Jt = num.resjac(zt, p)
+                rt, Jt = resjac(zt, p)
                 nt2 = float(rt @ rt)
                 if np.isfinite(nt2) and nt2 < n2:
                     accepted = True
@@ -331,9 +350,13 @@ class ChainModel:
             nr = float(np.max(np.abs(r)))
         return z, nr
 
-    def evaluate(self, z: np.ndarray, p: np.ndarray) -> dict:
-        """Geometry and contact forces at ``z`` (numpy arrays, SI; see ``report_names``)."""
-        return self._numeric().report(z, p)
+    def evaluate(self, z: np.ndarray, p: np.ndarray, reference: bool = False) -> dict:
+        """Geometry and contact forces at ``z`` (n+2,) with parameters ``p``: a dict of
+        numpy arrays (SI; see ``report_names``: C, pm, pp (n, 2) m, phi (n, 1) rad,
+        samp_f (n S, 1) N, samp_fv (n S, 2) N, ring_f (n, 1) N).  ``reference=True``
+        evaluates on CasADi's VM (else the compiled library once it is loaded)."""
+        num = self._numeric()
+        return num.report_vm(z, p) if reference else num.report(z, p)
 
 
 def _cache_dir():
@@ -344,9 +367,308 @@ def _cache_dir():
     return Path(d)
 
 
-def _jit_source(funcs, tag: str):
-    """(C source, cached .so path) of CasADi functions, or None if JIT is off
-    (``JSNAKE_NO_JIT=1``) or there is no gcc."""
+#: C source of :meth:`ChainModel.solve`'s loop, appended to the CasADi-generated code of
+#: ``residual_jac`` (it calls it directly); ``@NAME@`` are filled in per model.
+_NEWTON_C = r"""
+/* ---- jsnake: damped Newton + Levenberg-Marquardt driver (ChainModel.solve in C) ---- */
+#include <math.h>
+#include <string.h>
+#define JS_NZ @NZ@
+#define JS_NQ @NQ@
+#define JS_SZARG @SZARG@
+#define JS_SZRES @SZRES@
+#define JS_SZIW @SZIW@
+#define JS_SZW @SZW@
+
+static int js_rj(const double *z, const double *p, double *r, double *J, casadi_int *iw,
+                 double *w) {
+  const casadi_real *arg[JS_SZARG];
+  casadi_real *res[JS_SZRES];
+  arg[0] = z; arg[1] = p; res[0] = r; res[1] = J;
+  return residual_jac(arg, res, iw, w, 0);
+}
+
+/* max |x_i|, NaN if any entry is NaN (as numpy's max(abs(x))) */
+static double js_maxabs(const double *x, int n) {
+  double m = 0.0;
+  for (int i = 0; i < n; ++i) {
+    double a = fabs(x[i]);
+    if (a != a) return a;
+    if (a > m) m = a;
+  }
+  return m;
+}
+
+/* Solve A x = b (A n x n column-major, overwritten; b overwritten by x) by LU with
+   partial pivoting (LAPACK dgesv's algorithm).  1 if a pivot is exactly zero. */
+static int js_lusolve(int n, double *A, double *b) {
+  for (int k = 0; k < n; ++k) {
+    int pk = k;
+    double amax = fabs(A[k + k * n]);
+    for (int i = k + 1; i < n; ++i) {
+      double a = fabs(A[i + k * n]);
+      if (a > amax) { amax = a; pk = i; }
+    }
+    if (amax == 0.0) return 1;
+    if (pk != k) {
+      for (int j = 0; j < n; ++j) {
+        double t = A[k + j * n]; A[k + j * n] = A[pk + j * n]; A[pk + j * n] = t;
+      }
+      double t = b[k]; b[k] = b[pk]; b[pk] = t;
+    }
+    double inv = 1.0 / A[k + k * n];
+    for (int i = k + 1; i < n; ++i) A[i + k * n] *= inv;
+    for (int j = k + 1; j < n; ++j) {
+      double akj = A[k + j * n];
+      if (akj != 0.0)
+        for (int i = k + 1; i < n; ++i) A[i + j * n] -= A[i + k * n] * akj;
+    }
+    double bk = b[k];
+    for (int i = k + 1; i < n; ++i) b[i] -= A[i + k * n] * bk;
+  }
+  for (int k = n - 1; k >= 0; --k) {
+    b[k] /= A[k + k * n];
+    double bk = b[k];
+    for (int i = 0; i < k; ++i) b[i] -= A[i + k * n] * bk;
+  }
+  return 0;
+}
+
+/* Smallest eigenvalue of the symmetric n x n matrix S (column-major, overwritten):
+   cyclic Jacobi rotations until the off-diagonal part is negligible. */
+static double js_eigmin(int n, double *S) {
+  for (int sweep = 0; sweep < 100; ++sweep) {
+    double off = 0.0, dia = 0.0;
+    for (int j = 0; j < n; ++j) {
+      dia += S[j + j * n] * S[j + j * n];
+      for (int i = 0; i < j; ++i) off += S[i + j * n] * S[i + j * n];
+    }
+    if (!(off > 1e-32 * dia) || off == 0.0) break;
+    for (int pp = 0; pp < n - 1; ++pp)
+      for (int q = pp + 1; q < n; ++q) {
+        double apq = S[pp + q * n];
+        if (apq == 0.0) continue;
+        double app = S[pp + pp * n], aqq = S[q + q * n];
+        double theta = (aqq - app) / (2.0 * apq);
+        double t = (theta >= 0 ? 1.0 : -1.0) / (fabs(theta) + sqrt(theta * theta + 1.0));
+        double c = 1.0 / sqrt(t * t + 1.0), s = t * c;
+        for (int k = 0; k < n; ++k) {
+          double skp = S[k + pp * n], skq = S[k + q * n];
+          S[k + pp * n] = c * skp - s * skq;
+          S[k + q * n] = s * skp + c * skq;
+        }
+        for (int k = 0; k < n; ++k) {
+          double spk = S[pp + k * n], sqk = S[q + k * n];
+          S[pp + k * n] = c * spk - s * sqk;
+          S[q + k * n] = s * spk + c * sqk;
+        }
+        S[pp + q * n] = 0.0; S[q + pp * n] = 0.0;
+      }
+  }
+  double m = S[0];
+  for (int i = 1; i < n; ++i) if (S[i + i * n] < m) m = S[i + i * n];
+  return m;
+}
+
+CASADI_SYMBOL_EXPORT int jsnake_newton_work(void) {
+  return 8 * JS_NZ + 4 * JS_NZ * JS_NZ + JS_NQ * JS_NQ + JS_SZW + 8;
+}
+
+/* ChainModel.solve (same algorithm, see its docstring): z0 (NZ,), p, tol, max_iter ->
+   zo (NZ,), info = (max |residual|, residual evaluations, phase: 1 Newton, 2 LM,
+   shifted Newton steps).
+   Returns 0, or 1 where numpy's solve would raise LinAlgError (the caller then reruns
+   the Python reference, which raises the same). */
+CASADI_SYMBOL_EXPORT int jsnake_newton(const double *z0, const double *p, double tol,
+                                       int max_iter, double *zo, double *info, double *wk) {
+  const int nz = JS_NZ, n = JS_NQ;
+  double *z = wk, *r = z + nz, *dz = r + nz, *zb = dz + nz, *zt = zb + nz, *rt = zt + nz;
+  double *g = rt + nz, *J = g + nz, *A = J + nz * nz, *Jt = A + nz * nz;
+  double *JtJ = Jt + nz * nz, *Q = JtJ + nz * nz, *cw = Q + n * n;
+  casadi_int iw[JS_SZIW + 1];
+  int nev = 0, nsh = 0;
+  memcpy(z, z0, nz * sizeof(double));
+  js_rj(z, p, r, J, iw, cw); ++nev;
+  double nr = js_maxabs(r, nz);
+  memcpy(zb, z, nz * sizeof(double));
+  double nb = nr;
+  for (int it = 0; it < max_iter / 2; ++it) {
+    if (!isfinite(nr) || nr < tol) break;
+    memcpy(A, J, nz * nz * sizeof(double));
+    for (int i = 0; i < nz; ++i) dz[i] = -r[i];
+    if (js_lusolve(nz, A, dz)) break;
+    int fin = 1;
+    for (int i = 0; i < nz; ++i) if (!isfinite(dz[i])) fin = 0;
+    if (!fin) break;
+    double rd = 0.0;
+    for (int i = 0; i < n; ++i) rd += r[i] * dz[i];
+    if (rd > 0) {
+      double tr = 0.0;
+      ++nsh;
+      for (int j = 0; j < n; ++j)
+        for (int i = 0; i < n; ++i) Q[i + j * n] = 0.5 * (J[i + j * nz] + J[j + i * nz]);
+      for (int i = 0; i < n; ++i) tr += Q[i + i * n];
+      double lmin = js_eigmin(n, Q);
+      double scale = tr / n;
+      if (!(scale >= 1e-12)) scale = (scale != scale) ? scale : 1e-12;
+      double sh = (-lmin > 0.0 || -lmin != -lmin ? -lmin : 0.0) + 1e-3 * scale;
+      memcpy(A, J, nz * nz * sizeof(double));
+      for (int i = 0; i < n; ++i) A[i + i * nz] += sh;
+      for (int i = 0; i < nz; ++i) dz[i] = -r[i];
+      if (js_lusolve(nz, A, dz)) return 1;
+    }
+    double big = js_maxabs(dz, n);
+    if (big > 0.087) {
+      double s = 0.087 / big;
+      for (int i = 0; i < nz; ++i) dz[i] *= s;
+    }
+    for (int i = 0; i < nz; ++i) z[i] += dz[i];
+    js_rj(z, p, r, J, iw, cw); ++nev;
+    nr = js_maxabs(r, nz);
+    if (isfinite(nr) && nr < nb) { memcpy(zb, z, nz * sizeof(double)); nb = nr; }
+  }
+  if (nb < tol) {
+    memcpy(zo, zb, nz * sizeof(double));
+    info[0] = nb; info[1] = nev; info[2] = 1; info[3] = nsh;
+    return 0;
+  }
+  /* Levenberg-Marquardt from the best iterate (monotone in the 2-norm) */
+  memcpy(z, zb, nz * sizeof(double));
+  nr = nb;
+  js_rj(z, p, r, J, iw, cw); ++nev;
+  double n2 = 0.0, tjj = 0.0;
+  for (int i = 0; i < nz; ++i) n2 += r[i] * r[i];
+  for (int i = 0; i < nz * nz; ++i) tjj += J[i] * J[i];
+  double lam = 1e-6 * tjj / nz + 1e-30;
+  for (int it = 0; it < max_iter; ++it) {
+    if (nr < tol) break;
+    for (int j = 0; j < nz; ++j) {
+      double gj = 0.0;
+      for (int k = 0; k < nz; ++k) gj += J[k + j * nz] * r[k];
+      g[j] = gj;
+      for (int i = 0; i <= j; ++i) {
+        double s = 0.0;
+        for (int k = 0; k < nz; ++k) s += J[k + i * nz] * J[k + j * nz];
+        JtJ[i + j * nz] = s; JtJ[j + i * nz] = s;
+      }
+    }
+    int accepted = 0;
+    double nt2 = 0.0;
+    for (int lm = 0; lm < 25; ++lm) {
+      memcpy(A, JtJ, nz * nz * sizeof(double));
+      for (int i = 0; i < nz; ++i) { A[i + i * nz] += lam; dz[i] = -g[i]; }
+      if (js_lusolve(nz, A, dz)) return 1;
+      for (int i = 0; i < nz; ++i) zt[i] = z[i] + dz[i];
+      js_rj(zt, p, rt, Jt, iw, cw); ++nev;
+      nt2 = 0.0;
+      for (int i = 0; i < nz; ++i) nt2 += rt[i] * rt[i];
+      if (isfinite(nt2) && nt2 < n2) {
+        accepted = 1;
+        lam = lam * 0.1 > 1e-30 ? lam * 0.1 : 1e-30;
+        break;
+      }
+      lam *= 10.0;
+    }
+    if (!accepted) break;
+    double *t;
+    memcpy(z, zt, nz * sizeof(double));
+    t = r; r = rt; rt = t;
+    t = J; J = Jt; Jt = t;
+    n2 = nt2;
+    nr = js_maxabs(r, nz);
+  }
+  memcpy(zo, z, nz * sizeof(double));
+  info[0] = nr; info[1] = nev; info[2] = 2; info[3] = nsh;
+  return 0;
+}
+"""
+
+
+#: C source of the windowed nearest-sample search of :meth:`Env.assign` (with a route
+#: guess): for each point, the nearest of the samples ``c-k .. c+k`` (clipped) around
+#: ``c = searchsorted(s, s_guess)``, then its projected arc length, lateral offset and the
+#: "far" test that sends a point to the global search (done in numpy by the caller).
+_ASSIGN_C = r"""
+#include <math.h>
+int jsnake_assign(int N, const double *x, const double *sg, int k, int M,
+                  const double *s, const double *pts, const double *tan, const double *nrm,
+                  const double *rad, const unsigned char *valid, long long *idx,
+                  double *so, double *lat, unsigned char *ok) {
+  int nfar = 0;
+  for (int a = 0; a < N; ++a) {
+    double v = sg[a], xa = x[2 * a], ya = x[2 * a + 1];
+    int lo = 0, hi = M;              /* numpy searchsorted, side "left" */
+    while (lo < hi) {
+      int mid = lo + (hi - lo) / 2;
+      if (s[mid] < v) lo = mid + 1; else hi = mid;
+    }
+    int c = lo > M - 1 ? M - 1 : lo;
+    int best = -1;
+    double bd = 0.0;
+    for (int o = -k; o <= k; ++o) {
+      int j = c + o;
+      j = j < 0 ? 0 : (j > M - 1 ? M - 1 : j);
+      double dx = xa - pts[2 * j], dy = ya - pts[2 * j + 1];
+      double d2 = dx * dx + dy * dy;
+      if (best < 0 || d2 < bd) { best = j; bd = d2; }
+    }
+    double rx = xa - pts[2 * best], ry = ya - pts[2 * best + 1];
+    double along = rx * tan[2 * best] + ry * tan[2 * best + 1];
+    double rr = rad[best] + 0.005;
+    int far = (fabs(along) > 1e-3 && valid[best]) || bd > rr * rr;
+    nfar += far;
+    idx[a] = best;
+    so[a] = s[best] + along;
+    lat[a] = rx * nrm[2 * best] + ry * nrm[2 * best + 1];
+    ok[a] = valid[best] && fabs(along) < 2e-3;
+  }
+  return nfar;
+}
+"""
+
+_KERNELS: list = []
+
+
+def assign_kernel():
+    """The ctypes handle of the compiled :data:`_ASSIGN_C` (built once, cached like the
+    models' libraries; tiny, so compiled in the foreground), or None (no gcc, or
+    ``JSNAKE_NO_JIT=1``): then :meth:`Env.assign` stays on numpy."""
+    if _KERNELS:
+        return _KERNELS[0]
+    import ctypes
+    import hashlib
+    import os
+    import shutil
+    fn = None
+    if not os.environ.get("JSNAKE_NO_JIT") and shutil.which("gcc") is not None:
+        h = hashlib.sha256(_ASSIGN_C.encode()).hexdigest()[:16]
+        so = _cache_dir() / f"jsnake_assign_{h}.so"
+        if so.exists() or _build_so(_ASSIGN_C, so):
+            try:
+                fn = ctypes.CDLL(str(so)).jsnake_assign
+                i, vp = ctypes.c_int, ctypes.c_void_p
+                fn.argtypes = [i, vp, vp, i, i] + [vp] * 10
+                fn.restype = i
+            except (OSError, AttributeError):
+                fn = None
+    _KERNELS.append(fn)
+    return fn
+
+
+def _newton_source(model) -> str:
+    """The driver of :data:`_NEWTON_C` for ``model`` (its sizes filled in)."""
+    f = model.residual_jac
+    subs = {"NZ": model.nz, "NQ": model.n, "SZARG": max(f.sz_arg(), 2),
+            "SZRES": max(f.sz_res(), 2), "SZIW": f.sz_iw(), "SZW": f.sz_w()}
+    src = _NEWTON_C
+    for k, v in subs.items():
+        src = src.replace(f"@{k}@", str(int(v)))
+    return src
+
+
+def _jit_source(funcs, tag: str, extra: str = ""):
+    """(C source, cached .so path) of CasADi functions plus the C code ``extra``, or None
+    if JIT is off (``JSNAKE_NO_JIT=1``) or there is no gcc."""
     import hashlib
     import os
     import shutil
@@ -356,7 +678,7 @@ def _jit_source(funcs, tag: str):
         cg = ca.CodeGenerator(f"jsnake_{tag}.c", {"with_header": False})
         for f in funcs:
             cg.add(f)
-        src = cg.dump()
+        src = cg.dump() + extra
     except Exception:  # noqa: BLE001 - no code generation: the VM
         return None
     h = hashlib.sha256(src.encode()).hexdigest()[:16]
@@ -386,21 +708,79 @@ def _build_so(src: str, so) -> bool:
 
 
 def _externals(funcs, so):
+    """{name: CasADi external} of ``funcs`` in library ``so``, plus "__newton__": the
+    ctypes handle of its ``jsnake_newton`` (None if the library has none); None if the
+    library cannot be loaded."""
+    import ctypes
     try:
-        return {f.name(): ca.external(f.name(), str(so)) for f in funcs}
+        out = {f.name(): ca.external(f.name(), str(so)) for f in funcs}
     except Exception:  # noqa: BLE001 - unloadable library: the VM
         return None
+    try:
+        lib = ctypes.CDLL(str(so))
+        fn = lib.jsnake_newton
+        vp = ctypes.c_void_p
+        fn.argtypes = [vp, vp, ctypes.c_double, ctypes.c_int, vp, vp, vp]
+        fn.restype = ctypes.c_int
+        lib.jsnake_newton_work.restype = ctypes.c_int
+        out["__newton__"] = (lib, fn, int(lib.jsnake_newton_work()))
+    except (OSError, AttributeError):
+        out["__newton__"] = None
+    return out
+
+
+class _Bound:
+    """Zero-copy numeric calls (``Function.buffer``) of one pair of residual+Jacobian and
+    report functions: ``resjac(z, p) -> (r (nz,), J (nz, nz))``, ``report(z, p) -> dict``."""
+
+    def __init__(self, model, rj, rep):
+        self.nz = model.nz
+        self._z = np.zeros(model.nz)
+        self._p = np.zeros(model.layout.size)
+        self._r = np.zeros(model.nz)
+        self._J = np.zeros(rj.sparsity_out(1).nnz())
+        b, e = rj.buffer()
+        b.set_arg(0, memoryview(self._z))
+        b.set_arg(1, memoryview(self._p))
+        b.set_res(0, memoryview(self._r))
+        b.set_res(1, memoryview(self._J))
+        self._rj = (b, e, rj)
+        self._rep_out = []
+        b2, e2 = rep.buffer()
+        b2.set_arg(0, memoryview(self._z))
+        b2.set_arg(1, memoryview(self._p))
+        for k in range(rep.n_out()):
+            sp = rep.sparsity_out(k)
+            arr = np.zeros(sp.nnz())
+            self._rep_out.append((model.report_names[k], arr, sp.size1(), sp.size2()))
+            b2.set_res(k, memoryview(arr))
+        self._rep = (b2, e2, rep)
+
+    def resjac(self, z, p):
+        self._z[:] = z
+        self._p[:] = p
+        self._rj[1]()
+        return self._r.copy(), self._J.reshape(self.nz, self.nz, order="F").copy()
+
+    def report(self, z, p) -> dict:
+        self._z[:] = z
+        self._p[:] = p
+        self._rep[1]()
+        return {name: arr.reshape(n1, n2, order="F").copy()
+                for name, arr, n1, n2 in self._rep_out}
 
 
 class _NumericFns:
-    """Zero-copy numeric calls (``Function.buffer``) of a model's residual+Jacobian and
-    report functions (same graph), compiled to C when a compiler is available.
+    """Numeric calls of a model's residual+Jacobian and report functions (same graph) and
+    of its C Newton driver, compiled to C when a compiler is available.
 
     A library cached in ``$JSNAKE_CACHE`` / ``~/.cache/jsnake`` is loaded at once; else
     the functions run on CasADi's VM while gcc builds the library in a background thread
     (~10-20 s per model on a 2-core machine; the calls switch over when it is ready), so
     a fresh machine (CI) never waits for the compiler.  ``JSNAKE_JIT_WAIT=1`` compiles in
-    the foreground; ``JSNAKE_NO_JIT=1`` never compiles."""
+    the foreground; ``JSNAKE_NO_JIT=1`` never compiles.  ``resjac_vm`` / ``report_vm``
+    always run on the VM (the reference path); ``newton`` is None-returning until the
+    compiled driver is loaded."""
 
     def __init__(self, model: ChainModel):
         import hashlib
@@ -411,15 +791,15 @@ class _NumericFns:
                              ).hexdigest()[:10]
         self.model = model
         self.nz = model.nz
-        self.np_ = model.layout.size
-        self._z = np.zeros(self.nz)
-        self._p = np.zeros(self.np_)
-        self._r = np.zeros(self.nz)
         self._pending = None
         self.compiled = False
         self._thread = None
+        self.last_info = {}     # diagnostics of the last compiled solve (tests)
+        self._vm = _Bound(model, model.residual_jac, model.report)
+        self.resjac_vm = self._vm.resjac
+        self.report_vm = self._vm.report
         funcs = [model.residual_jac, model.report]
-        js = _jit_source(funcs, tag)
+        js = _jit_source(funcs, tag, _newton_source(model))
         comp = None
         if js is not None:
             src, so = js
@@ -452,41 +832,45 @@ class _NumericFns:
     def _bind(self, comp):
         model = self.model
         self.compiled = comp is not None
-        rj = comp["residual_jac"] if comp else model.residual_jac
-        rep = comp["report"] if comp else model.report
-        jsp = rj.sparsity_out(1)
-        self._J = np.zeros(jsp.nnz())
-        b, e = rj.buffer()
-        b.set_arg(0, memoryview(self._z))
-        b.set_arg(1, memoryview(self._p))
-        b.set_res(0, memoryview(self._r))
-        b.set_res(1, memoryview(self._J))
-        self._rj = (b, e, rj)
-        self._rep_out = []
-        b2, e2 = rep.buffer()
-        b2.set_arg(0, memoryview(self._z))
-        b2.set_arg(1, memoryview(self._p))
-        for k in range(rep.n_out()):
-            sp = rep.sparsity_out(k)
-            arr = np.zeros(sp.nnz())
-            self._rep_out.append((model.report_names[k], arr, sp.size1(), sp.size2(),
-                                  sp.is_dense()))
-            b2.set_res(k, memoryview(arr))
-        self._rep = (b2, e2, rep)
+        self._fast = (_Bound(model, comp["residual_jac"], comp["report"]) if comp
+                      else self._vm)
+        self._newton = None
+        drv = comp.get("__newton__") if comp else None
+        if drv is not None:
+            lib, fn, nwork = drv
+            self._nz0 = np.zeros(self.nz)
+            self._np = np.zeros(model.layout.size)
+            self._zo = np.zeros(self.nz)
+            self._info = np.zeros(4)
+            self._wk = np.zeros(nwork)
+            self._ptr = tuple(a.ctypes.data for a in (self._nz0, self._np, self._zo,
+                                                      self._info, self._wk))
+            self._newton = (lib, fn)
+
+    def newton(self, z0, p, tol, max_iter):
+        """:meth:`ChainModel.solve` in the compiled driver: ``(z, max |residual|)``, or
+        None if there is no driver (yet) or it hit a singular matrix (the caller runs the
+        Python loop, which then raises as before)."""
+        if self._pending is not None:
+            self._swap()
+        if self._newton is None:
+            return None
+        self._nz0[:] = z0
+        self._np[:] = p
+        a, b, c, d, e = self._ptr
+        if self._newton[1](a, b, tol, max_iter, c, d, e) != 0:
+            return None
+        i = self._info
+        self.last_info = {"residual": float(i[0]), "evaluations": int(i[1]),
+                          "phase": "newton" if i[2] == 1 else "lm", "shifts": int(i[3])}
+        return self._zo.copy(), float(i[0])
 
     def resjac(self, z, p):
         if self._pending is not None:
             self._swap()
-        self._z[:] = z
-        self._p[:] = p
-        self._rj[1]()
-        return self._r.copy(), self._J.reshape(self.nz, self.nz, order="F").copy()
+        return self._fast.resjac(z, p)
 
     def report(self, z, p) -> dict:
         if self._pending is not None:
             self._swap()
-        self._z[:] = z
-        self._p[:] = p
-        self._rep[1]()
-        return {name: arr.reshape(n1, n2, order="F").copy()
-                for name, arr, n1, n2, _d in self._rep_out}
+        return self._fast.report(z, p)

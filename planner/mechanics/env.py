@@ -8,11 +8,16 @@ Everything is SI and 2D (the x-y plane, docs/conventions.md).
 from __future__ import annotations
 
 import math
+import weakref
 from dataclasses import dataclass
 
 import numpy as np
 
 from ..errors import BadInputError
+
+#: Env -> (assign kernel, contiguous copies of its arrays, their addresses); kept out of
+#: the (picklable) Env itself: addresses are per process
+_KERN_BY_ENV: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
 
 
 @dataclass(frozen=True, eq=False)
@@ -130,14 +135,21 @@ class Env:
         return env
 
     # ------------------------------------------------------------ queries
-    def assign(self, x: np.ndarray, s_guess=None, window: float = 0.012):
-        """Nearest tube sample of each point x (N,2): returns (idx (N,), s (N,) projected
-        route arc length, lateral offset (N,), in_tube (N,) bool).
+    def assign(self, x: np.ndarray, s_guess=None, window: float = 0.012,
+               reference: bool = False):
+        """Nearest tube sample of each point x (N,2) m: returns (idx (N,) int, s (N,) m
+        projected route arc length, lateral offset (N,) m (> 0 left), in_tube (N,) bool).
 
-        ``s_guess`` (N,) m restricts the search to samples within ``window`` of it (a
-        global search is used where that finds nothing close)."""
+        ``s_guess`` (N,) m restricts the search to samples within ``window`` m of it (a
+        global search is used where that finds nothing close).  With a guess the search
+        runs in a small compiled kernel when one is available (same arithmetic, see
+        ``chain.assign_kernel``); ``reference=True`` always uses numpy."""
         x = np.atleast_2d(np.asarray(x, float))
         M = len(self.pts)
+        if s_guess is not None and not reference:
+            out = self._assign_fast(x, s_guess, int(math.ceil(window / self._ds)))
+            if out is not None:
+                return out
         if s_guess is not None:
             k = int(math.ceil(window / self._ds))
             c = np.clip(np.searchsorted(self.s, np.asarray(s_guess, float)), 0, M - 1)
@@ -163,6 +175,33 @@ class Env:
         s = self.s[idx] + along
         lat = (rel * self.nrm[idx]).sum(1)
         return idx, s, lat, self.valid[idx] & (np.abs(along) < 2e-3)
+
+    def _assign_fast(self, x, s_guess, k):
+        """:meth:`assign` with a guess in the compiled kernel; None if there is no kernel
+        or a point needs the global search (the caller then runs the numpy path)."""
+        kern = _KERN_BY_ENV.get(self)
+        if kern is None:
+            from .chain import assign_kernel
+            fn = assign_kernel()
+            arrs = tuple(np.ascontiguousarray(a, dtype=dt) for a, dt in (
+                (self.s, float), (self.pts, float), (self.tan, float), (self.nrm, float),
+                (self.rad, float), (self.valid, np.uint8)))
+            kern = (fn, arrs, tuple(a.ctypes.data for a in arrs))
+            _KERN_BY_ENV[self] = kern
+        fn, _keep, ptrs = kern
+        if fn is None:
+            return None
+        n = len(x)
+        x = np.ascontiguousarray(x, dtype=float)
+        sg = np.ascontiguousarray(np.broadcast_to(np.asarray(s_guess, float), (n,)))
+        idx = np.empty(n, np.int64)
+        s = np.empty(n)
+        lat = np.empty(n)
+        ok = np.empty(n, np.uint8)
+        if fn(n, x.ctypes.data, sg.ctypes.data, k, len(self.s), *ptrs, idx.ctypes.data,
+              s.ctypes.data, lat.ctypes.data, ok.ctypes.data):
+            return None
+        return idx, s, lat, ok.view(bool)
 
     def project_s(self, x: np.ndarray) -> np.ndarray:
         """Route arc length (m) of the nearest centreline point of each x (N,2)."""

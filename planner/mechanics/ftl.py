@@ -123,8 +123,16 @@ def fjm_friction_mean(spec, params, bend):
 class FtlSimulator:
     """Runs one FTL execution of a planar chain along signed path bends (see module doc)."""
 
-    def __init__(self, spec, env, signed_bends, cycles, mode, params, record_rects=False):
+    def __init__(self, spec, env, signed_bends, cycles, mode, params, record_rects=False,
+                 reference=None):
         self.spec, self.env, self.params = spec, env, params
+        # reference=True: the plain numerics (Python Newton loop on CasADi's VM, numpy
+        # sample assignment) that the fast path is tested against; None: the environment
+        # variable JSNAKE_MECH_REFERENCE=1 decides (so simulate() can be switched too)
+        if reference is None:
+            import os
+            reference = os.environ.get("JSNAKE_MECH_REFERENCE", "") not in ("", "0")
+        self.reference = bool(reference)
         self.L = spec.segment_length
         self.path = np.asarray(signed_bends, float)
         self.n_path = len(self.path)
@@ -230,7 +238,7 @@ class FtlSimulator:
         parameters), to save an evaluation."""
         sl, env = self.sl, self.env
         if ev is None:
-            ev = self.model.evaluate(z, P)
+            ev = self.model.evaluate(z, P, reference=self.reference)
         pm, phi = ev["pm"], ev["phi"].ravel()
         S = len(SAMPLE_T)
         tdir = np.stack([np.cos(phi), np.sin(phi)], 1)
@@ -239,7 +247,8 @@ class FtlSimulator:
         _mj, frac, _u = self._joint_world()
         u = frac + np.arange(mj)
         s_guess = ((u[:, None] + np.asarray(SAMPLE_T)[None, :]) * self.L).ravel()
-        idx_a, s_a, _lat, ok = env.assign(X, s_guess=s_guess, window=0.008)
+        idx_a, s_a, _lat, ok = env.assign(X, s_guess=s_guess, window=0.008,
+                                            reference=self.reference)
         nS = self.N * S
         idx = np.zeros(nS, int)
         idx[: mj * S] = idx_a
@@ -303,18 +312,18 @@ class FtlSimulator:
         if self.wall_friction:
             P[self.sl["samp_F"]] = self._wall_friction_loads(P, mj)
         for it in range(3):
-            z, res = self.model.solve(z, P)
+            z, res = self.model.solve(z, P, reference=self.reference)
             if self.wall_friction and it == 0:
                 # one fixed-point update of the lagged friction with the new contacts
-                ev = self.model.evaluate(z, P)
+                ev = self.model.evaluate(z, P, reference=self.reference)
                 S = len(SAMPLE_T)
                 for i in range(mj):
                     self.fn_by_body[mj - 1 - i] = ev["samp_f"].ravel()[i * S:(i + 1) * S]
                     self.phi_by_body[mj - 1 - i] = float(ev["phi"][i, 0])
                 P[self.sl["samp_F"]] = self._wall_friction_loads(P, mj)
-                z, res = self.model.solve(z, P)
+                z, res = self.model.solve(z, P, reference=self.reference)
             # keep the assignment if no sample moved by more than 1 mm in the solve
-            ev = self.model.evaluate(z, P)
+            ev = self.model.evaluate(z, P, reference=self.reference)
             phi = ev["phi"][:mj, 0]
             tdir = np.stack([np.cos(phi), np.sin(phi)], 1)
             Xn = (ev["pm"][:mj, None, :] + np.asarray(SAMPLE_T)[None, :, None] * self.L
@@ -345,7 +354,7 @@ class FtlSimulator:
         if cache is not None and cache[0] is z:
             ev = cache[1]
         else:
-            ev = self.model.evaluate(z, P)
+            ev = self.model.evaluate(z, P, reference=self.reference)
         if self.mode == "tdcr" or self.params.mu_wall > 0:
             S0 = len(SAMPLE_T)
             sf = ev["samp_f"].ravel()

@@ -1,0 +1,194 @@
+"""The fast numerics of the mechanics model give the reference numerics' predictions.
+
+Fast path: the Newton/LM loop in the model's compiled C library and the compiled sample
+assignment kernel.  Reference path (``JSNAKE_MECH_REFERENCE=1`` / ``reference=True``):
+the plain Python loop on CasADi's VM and numpy.  Physics is shared, so the two must give
+the same predictions (issue 4 speed work: Table II cells within 0.01 mN or 1e-6
+relative, metrics within 1e-6 relative, the same status and states).
+"""
+
+from __future__ import annotations
+
+import math
+import shutil
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from planner.mechanics import load_params, reference_env, simulate
+from planner.mechanics.chain import assign_kernel
+from planner.mechanics.ftl import get_model
+from planner.problem import load_problem
+from planner.robot import RobotSpec
+
+ROOT = Path(__file__).resolve().parents[1]
+SPEC = RobotSpec()
+DEG = math.pi / 180
+
+pytestmark = pytest.mark.skipif(shutil.which("gcc") is None,
+                                reason="no C compiler: there is no fast path to compare")
+
+
+def _model(spec, n, n_rings):
+    """The cached model a simulation of n joints past ``n_rings`` rings uses."""
+    return get_model(spec, n, 2 * n_rings, load_params())
+
+
+def _fast_ready(spec, n, n_rings=3):
+    """Wait for the compiled library of that model; True if its C driver is loaded."""
+    m = _model(spec, n, n_rings)
+    assert m.wait_compiled(300.0), "the model library did not compile"
+    return m._numeric()._newton is not None
+
+
+def _both(monkeypatch, *args, **kw):
+    monkeypatch.setenv("JSNAKE_MECH_REFERENCE", "1")
+    ref = simulate(*args, **kw)
+    monkeypatch.setenv("JSNAKE_MECH_REFERENCE", "0")
+    fast = simulate(*args, **kw)
+    return ref, fast
+
+
+def _assert_same(ref, fast):
+    assert fast.status == ref.status
+    assert [s.kind for s in fast.steps] == [s.kind for s in ref.steps]
+    assert fast.diagnostics["unconverged_states"] == ref.diagnostics["unconverged_states"]
+    for ck, phases in ref.forces.items():
+        for ph, v in phases.items():
+            w = fast.forces[ck][ph]
+            if v is None or w is None:
+                assert v is w, (ck, ph, v, w)
+            else:
+                assert abs(w - v) <= max(1e-5, 1e-6 * abs(v)), (ck, ph, v, w)  # 0.01 mN
+    for k, v in ref.metrics.items():
+        w = fast.metrics[k]
+        if isinstance(v, float) and math.isnan(v):
+            assert math.isnan(w), k
+        else:
+            assert abs(w - v) <= 1e-6 * max(abs(v), 1e-9), (k, v, w)
+    for a, b in zip(ref.steps, fast.steps, strict=True):
+        assert a.phase == b.phase and a.ell == b.ell
+        np.testing.assert_allclose(b.q, a.q, rtol=0, atol=1e-8)
+        np.testing.assert_allclose(b.ring_force, a.ring_force, rtol=1e-6, atol=1e-8)
+        assert abs(b.wall_force - a.wall_force) <= 1e-6 * max(a.wall_force, 1e-3)
+
+
+@pytest.mark.parametrize("name", ["c_gentle", "s_sharp"])
+@pytest.mark.parametrize("mode", ["fjm", "tdcr"])
+def test_fast_numerics_equal_reference_on_the_paper_channels(monkeypatch, name, mode):
+    prob = load_problem(ROOT / "problems" / f"{name}.toml")
+    sb = np.asarray(prob.reference_bends(), float)
+    assert _fast_ready(prob.robot, min(prob.robot.segment_count, len(sb)),
+                       len(prob.checkpoints))
+    b, d = np.abs(sb), np.where(sb >= 0, 0.0, math.pi)
+    ref, fast = _both(monkeypatch, prob, b, d, mode=mode, params=load_params(),
+                      record_rects=True)
+    assert len(fast.steps) == (157 if mode == "fjm" else 49)   # all steps of 12 cycles
+    _assert_same(ref, fast)
+
+
+@pytest.mark.parametrize("seed,mode", [(3, "fjm"), (11, "tdcr")])
+def test_fast_numerics_equal_reference_on_a_random_planar_route(monkeypatch, seed, mode):
+    rng = np.random.default_rng(seed)
+    sb = rng.uniform(-14.0, 14.0, 12) * DEG
+    assert _fast_ready(SPEC, 12)
+    ref, fast = _both(monkeypatch, None, sb, None, mode=mode, env=reference_env(SPEC, sb),
+                      spec=SPEC, params=load_params(), record_rects=True)
+    _assert_same(ref, fast)
+
+
+def _same_residual(rf, rr, tol=1e-9):
+    """Both converged (below tol: round-off decides the digits), or the same stall."""
+    assert (rf < tol) == (rr < tol), (rf, rr)
+    assert rr < tol or abs(rf - rr) <= 1e-6 * rr, (rf, rr)
+
+
+def _contact_state(gravity):
+    """(model, z0, p) of a 12-joint chain in a bent tube, started straight (far from its
+    equilibrium: the walls push it), with or without gravity across the tube."""
+    sb = np.array([10, 12, -8, 14, 9, -12, 11, 13, -10, 8, 12, 14], float) * DEG
+    env = reference_env(SPEC, sb, gravity=gravity)
+    from planner.mechanics import cycles_from_path
+    from planner.mechanics.ftl import FtlSimulator
+    params = load_params()
+    sim = FtlSimulator(SPEC, env, sb, cycles_from_path(sb), "tdcr", params, reference=True)
+    sim.ell = 12.0
+    P, mj, _u = sim._params(None)
+    z0 = np.zeros(sim.model.nz)
+    z0[:mj] = 0.6 * sb[:mj]
+    sim._assign(P, z0, mj)
+    return sim.model, z0, P
+
+
+@pytest.mark.parametrize("gravity,max_iter", [(None, 80), (None, 6), ((0.0, -9.81), 12)])
+def test_compiled_newton_driver_equals_the_python_loop(gravity, max_iter):
+    """One solve, fast against reference; a small max_iter stops the Newton phase early so
+    the Levenberg-Marquardt phase of the driver runs too (and stalls where the Python loop
+    stalls)."""
+    model, z0, P = _contact_state(gravity)
+    assert _fast_ready(SPEC, 12)
+    assert model is _model(SPEC, 12, 3)
+    zr, rr = model.solve(z0, P, max_iter=max_iter, reference=True)
+    zf, rf = model.solve(z0, P, max_iter=max_iter)
+    info = model._numeric().last_info
+    assert info["phase"] == ("newton" if max_iter == 80 else "lm")
+    np.testing.assert_allclose(zf, zr, rtol=0, atol=1e-9)
+    _same_residual(rf, rr)
+    if max_iter == 80:
+        assert rr < 1e-9      # a real equilibrium, not a stalled solve
+
+
+def test_compiled_newton_driver_equals_the_python_loop_on_shifted_steps(monkeypatch):
+    """The uphill-step shift (Jacobi eigenvalue in C, LAPACK in numpy): every solve of the
+    tendon-only C-Gentle run whose C solve took a shifted step, repeated on the Python
+    loop."""
+    prob = load_problem(ROOT / "problems" / "c_gentle.toml")
+    sb = np.asarray(prob.reference_bends(), float)
+    n = min(prob.robot.segment_count, len(sb))
+    assert _fast_ready(prob.robot, n, len(prob.checkpoints))
+    model = _model(prob.robot, n, len(prob.checkpoints))
+    num = model._numeric()
+    real = model.solve
+    shifted = []
+
+    def recording(z0, p, *a, **kw):
+        out = real(z0, p, *a, **kw)
+        if not kw.get("reference") and num.last_info.get("shifts", 0) > 0:
+            shifted.append((np.array(z0), np.array(p), out))
+        return out
+
+    monkeypatch.setattr(model, "solve", recording)
+    simulate(prob, np.abs(sb), np.where(sb >= 0, 0.0, math.pi), mode="tdcr",
+             params=load_params(), record_rects=False)
+    monkeypatch.undo()
+    assert len(shifted) >= 3
+    for z0, p, (zf, rf) in shifted:
+        zr, rr = model.solve(z0, p, reference=True)
+        np.testing.assert_allclose(zf, zr, rtol=0, atol=1e-9)
+        _same_residual(rf, rr)
+
+
+def test_assign_kernel_equals_numpy_on_a_bent_tube():
+    sb = np.array([12, -14, 9, 15, -6, 10], float) * DEG
+    env = reference_env(SPEC, sb)
+    assert assign_kernel() is not None
+    rng = np.random.default_rng(5)
+    s_true = rng.uniform(0.005, env.s_end - 0.005, 400)
+    base = np.stack([np.interp(s_true, env.s, env.pts[:, 0]),
+                     np.interp(s_true, env.s, env.pts[:, 1])], 1)
+    x = base + rng.normal(0.0, 0.002, base.shape)
+    guess = s_true + rng.normal(0.0, 0.002, len(s_true))
+    ref = env.assign(x, s_guess=guess, window=0.008, reference=True)
+    fast = env._assign_fast(x, guess, int(math.ceil(0.008 / env._ds)))
+    assert fast is not None   # no point needs the global search at 2 mm scatter
+    np.testing.assert_array_equal(fast[0], ref[0])
+    np.testing.assert_array_equal(fast[3], ref[3])
+    np.testing.assert_allclose(fast[1], ref[1], rtol=0, atol=1e-15)
+    np.testing.assert_allclose(fast[2], ref[2], rtol=0, atol=1e-15)
+    # a point far from its guess goes to the global search, in both paths alike
+    xf = np.vstack([x[:3], env.pts[-1] + [0.0, 0.001]])
+    gf = np.concatenate([guess[:3], [0.0]])
+    assert env._assign_fast(xf, gf, 16) is None
+    np.testing.assert_array_equal(env.assign(xf, s_guess=gf, window=0.008)[0],
+                                  env.assign(xf, s_guess=gf, window=0.008, reference=True)[0])

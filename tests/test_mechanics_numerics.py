@@ -192,3 +192,30 @@ def test_assign_kernel_equals_numpy_on_a_bent_tube():
     assert env._assign_fast(xf, gf, 16) is None
     np.testing.assert_array_equal(env.assign(xf, s_guess=gf, window=0.008)[0],
                                   env.assign(xf, s_guess=gf, window=0.008, reference=True)[0])
+
+
+@pytest.mark.parametrize("ell", [1.0, 4.5, 9.25, 12.0])
+def test_assign_state_kernel_equals_numpy(ell):
+    """FtlSimulator._assign in C writes the same parameters as its numpy reference."""
+    from planner.mechanics import cycles_from_path
+    from planner.mechanics.ftl import FtlSimulator
+    sb = np.array([10, 12, -8, 14, 9, -12, 11, 13, -10, 8, 12, 14], float) * DEG
+    env = reference_env(SPEC, sb, ring_s=(0.004, 0.05, 0.1))
+    sim = FtlSimulator(SPEC, env, sb, cycles_from_path(sb), "fjm", load_params())
+    sim.tube_extra = 1e-4
+    sim.ell = ell
+    P, mj, _u = sim._params(None)
+    z = sim._warm(mj)
+    z[:mj] = 0.9 * sb[:mj]
+    ev = sim.model.evaluate(z, P)
+    Pf, Pr = P.copy(), P.copy()
+    fast = sim._assign_fast(Pf, mj, ev)
+    assert fast is not None
+    got = (sim._ring_of.copy(), sim._last_s.copy(), sim._last_X.copy())
+    ref = sim._assign_py(Pr, mj, ev)
+    np.testing.assert_array_equal(fast[0], ref[0])
+    np.testing.assert_allclose(fast[1], ref[1], rtol=0, atol=1e-15)
+    np.testing.assert_allclose(Pf, Pr, rtol=0, atol=1e-15)
+    np.testing.assert_array_equal(got[0], sim._ring_of)
+    np.testing.assert_allclose(got[2], sim._last_X, rtol=0, atol=1e-15)
+    assert (Pr[sim.sl["ring_w"]] > 0).any()      # a ring is being passed

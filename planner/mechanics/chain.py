@@ -624,6 +624,69 @@ int jsnake_assign(int N, const double *x, const double *sg, int k, int M,
   }
   return nfar;
 }
+
+/* FtlSimulator._assign in one call (see its numpy reference): body samples of the
+   deployed segments from the report (pm (n, 2) C order, phi (n,)), their tube samples
+   (windowed search around the slot guess), wall weights, the ring samples, written into
+   the packed parameters P at the offsets off = (ring_t, ring_c, ring_n, ring_R, ring_w,
+   samp_a, samp_n, samp_R, samp_w).  Returns the number of samples that need the global
+   search (then nothing is written: the caller runs the numpy path). */
+int jsnake_assign_state(int mj, int N, int S, const double *T, const double *tl,
+                        double frac, double L,
+                        const double *pm, const double *phi, int k, int M,
+                        const double *s, const double *pts, const double *tan,
+                        const double *nrm, const double *rad, const unsigned char *valid,
+                        int nr, const double *rs, const double *rh, const double *rcen,
+                        const double *rnrm, const double *rrad, double tube_extra,
+                        double *P, const long long *off, long long *idx, double *so,
+                        double *X, long long *ring_of) {
+  int nS = N * S, n = mj * S;
+  double sg[4096], lat[4096];
+  unsigned char ok[4096];
+  if (n > 4096) return -1;
+  for (int i = 0; i < mj; ++i) {
+    double c = cos(phi[i]), sn = sin(phi[i]);
+    for (int j = 0; j < S; ++j) {
+      int a = i * S + j;
+      X[2 * a] = pm[2 * i] + tl[j] * c;
+      X[2 * a + 1] = pm[2 * i + 1] + tl[j] * sn;
+      sg[a] = ((frac + (double)i) + T[j]) * L;
+    }
+  }
+  int nfar = jsnake_assign(n, X, sg, k, M, s, pts, tan, nrm, rad, valid, idx, so, lat, ok);
+  if (nfar) return nfar;
+  for (int a = n; a < nS; ++a) { idx[a] = 0; so[a] = 0.0; ok[a] = 0; }
+  double *rt = P + off[0], *rc = P + off[1], *rn = P + off[2], *rR = P + off[3];
+  double *rw = P + off[4], *sa = P + off[5], *sn_ = P + off[6], *sR = P + off[7];
+  double *sw = P + off[8];
+  for (int a = 0; a < nS; ++a) {
+    double w = ok[a] ? 1.0 : 0.0;
+    for (int q = 0; q < nr; ++q)
+      if (fabs(so[a] - rs[q]) < rh[q] + 5e-4) w = 0.0;
+    sw[a] = w;
+    long long b = idx[a];
+    sa[2 * a] = pts[2 * b]; sa[2 * a + 1] = pts[2 * b + 1];
+    sn_[2 * a] = nrm[2 * b]; sn_[2 * a + 1] = nrm[2 * b + 1];
+    sR[a] = rad[b] + tube_extra;
+  }
+  for (int i = 0; i < N; ++i) {
+    rt[i] = 0.0; rc[2 * i] = 0.0; rc[2 * i + 1] = 0.0; rn[2 * i] = 0.0;
+    rn[2 * i + 1] = 0.0; rR[i] = 1.0; rw[i] = 0.0; ring_of[i] = -1;
+    if (i >= mj) continue;
+    double c = cos(phi[i]), sn = sin(phi[i]);
+    for (int q = nr - 1; q >= 0; --q) {
+      double al = ((rcen[2 * q] - pm[2 * i]) * c + (rcen[2 * q + 1] - pm[2 * i + 1]) * sn) / L;
+      if (al >= -1e-9 && al <= 1.0 + 1e-9) {
+        rt[i] = al < 0.0 ? 0.0 : (al > 1.0 ? 1.0 : al);
+        rc[2 * i] = rcen[2 * q]; rc[2 * i + 1] = rcen[2 * q + 1];
+        rn[2 * i] = rnrm[2 * q]; rn[2 * i + 1] = rnrm[2 * q + 1];
+        rR[i] = rrad[q]; rw[i] = 1.0; ring_of[i] = q;
+        break;
+      }
+    }
+  }
+  return 0;
+}
 """
 
 _KERNELS: list = []
@@ -651,8 +714,25 @@ def assign_kernel():
                 fn.restype = i
             except (OSError, AttributeError):
                 fn = None
+    st = None
+    if fn is not None:
+        try:
+            st = ctypes.CDLL(str(so)).jsnake_assign_state
+            i, vp, d = ctypes.c_int, ctypes.c_void_p, ctypes.c_double
+            st.argtypes = ([i, i, i, vp, vp, d, d, vp, vp, i, i] + [vp] * 6 + [i] + [vp] * 5
+                           + [d] + [vp] * 6)
+            st.restype = i
+        except (OSError, AttributeError):
+            st = None
     _KERNELS.append(fn)
+    _KERNELS.append(st)
     return fn
+
+
+def assign_state_kernel():
+    """ctypes handle of ``jsnake_assign_state`` (``FtlSimulator._assign`` in C), or None."""
+    assign_kernel()
+    return _KERNELS[1]
 
 
 def _newton_source(model) -> str:

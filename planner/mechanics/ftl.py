@@ -232,19 +232,100 @@ class FtlSimulator:
             P[sl["load_m"]] = mom
         return P, mj, u
 
+    def _ring_arrays(self):
+        """Per-ring arrays (built once): route arc length s (nr,) m, half thickness (nr,)
+        m, centre (nr, 2) m, in-plane normal of the axis (nr, 2), inner radius (nr,) m."""
+        ra = getattr(self, "_ra", None)
+        if ra is None:
+            rings = self.rings
+            ra = (np.array([r.s for r in rings], float),
+                  np.array([0.5 * r.thickness for r in rings], float),
+                  np.array([r.centre for r in rings], float).reshape(-1, 2),
+                  np.array([(-r.axis[1], r.axis[0]) for r in rings], float).reshape(-1, 2),
+                  np.array([r.inner_radius for r in rings], float),
+                  np.asarray(SAMPLE_T, float) * self.L)
+            self._ra = ra
+        return ra
+
+    def _samples(self, ev, mj):
+        """World positions (mj S, 2) m of the body samples of report ``ev`` and the unit
+        tangents (mj, 2) of the deployed segments."""
+        phi = ev["phi"][:mj, 0]
+        tdir = np.stack([np.cos(phi), np.sin(phi)], 1)
+        tl = self._ring_arrays()[5]
+        X = (ev["pm"][:mj, None, :] + tl[None, :, None] * tdir[:, None, :]).reshape(-1, 2)
+        return X, tdir
+
     def _assign(self, P, z, mj, ev=None):
         """Assign body samples to tube pieces and set wall weights (fixed during a solve).
         ``ev``: a report of the model at ``z`` (its geometry does not depend on the wall
-        parameters), to save an evaluation."""
-        sl, env = self.sl, self.env
+        parameters), to save an evaluation.  Returns (idx (N S,) tube sample of every body
+        sample (0 where not deployed), s (N S,) m their route arc length).
+
+        Runs in one compiled call (``chain.assign_state_kernel``) unless ``reference`` or
+        a sample needs the global search; :meth:`_assign_py` is the numpy reference."""
         if ev is None:
             ev = self.model.evaluate(z, P, reference=self.reference)
-        pm, phi = ev["pm"], ev["phi"].ravel()
+        if not self.reference and mj:
+            out = self._assign_fast(P, mj, ev)
+            if out is not None:
+                return out
+        return self._assign_py(P, mj, ev)
+
+    def _assign_fast(self, P, mj, ev):
+        """:meth:`_assign` in the compiled kernel; None to fall back to numpy."""
+        kc = getattr(self, "_akern", None)
+        if kc is None:
+            from .chain import assign_state_kernel
+            from .env import _KERN_BY_ENV
+            fn = assign_state_kernel()
+            env = self.env
+            if fn is not None:
+                env._assign_fast(env.pts[:1], env.s[:1], 1)     # builds the env's arrays
+            if fn is None or env not in _KERN_BY_ENV:
+                kc = (None,)
+            else:
+                S = len(SAMPLE_T)
+                ra = tuple(np.ascontiguousarray(a, float) for a in self._ring_arrays())
+                T = np.asarray(SAMPLE_T, float)
+                off = np.array([self.sl[k].start for k in (
+                    "ring_t", "ring_c", "ring_n", "ring_R", "ring_w", "samp_a", "samp_n",
+                    "samp_R", "samp_w")], np.int64)
+                bufs = (np.zeros(self.N * S, np.int64), np.zeros(self.N * S),
+                        np.zeros((self.N * S, 2)), np.zeros(self.N, np.int64))
+                keep = (ra, T, off, bufs)
+                eptrs = _KERN_BY_ENV[env][2]
+                kc = (fn, keep, int(math.ceil(0.008 / env._ds)), len(env.s), eptrs,
+                      T.ctypes.data, ra[5].ctypes.data,
+                      tuple(a.ctypes.data for a in ra[:5]), off.ctypes.data,
+                      tuple(b.ctypes.data for b in bufs), bufs)
+            self._akern = kc
+        if kc[0] is None:
+            return None
+        fn, _keep, k, M, eptrs, Tp, tlp, rptr, offp, bptr, bufs = kc
+        pm = np.ascontiguousarray(ev["pm"])
+        phi = np.ascontiguousarray(ev["phi"])
+        if not P.flags.c_contiguous or P.dtype != np.float64:
+            return None
+        nr = len(self.rings)
+        rc = fn(mj, self.N, len(SAMPLE_T), Tp, tlp, self.ell - mj, self.L,
+                pm.ctypes.data, phi.ctypes.data, k, M, *eptrs, nr, *rptr, self.tube_extra,
+                P.ctypes.data, offp, *bptr)
+        if rc != 0:
+            return None
+        idx, s, X, rk = (b.copy() for b in bufs)
+        self._ring_of = rk
+        self._last_s = s
+        self._last_X = X[: mj * len(SAMPLE_T)]
+        return idx, s
+
+    def _assign_py(self, P, mj, ev):
+        """The numpy reference of :meth:`_assign`."""
+        sl, env = self.sl, self.env
+        rs, rh, rcen, rnrm, rrad, tl = self._ring_arrays()
+        X, tdir = self._samples(ev, mj)
         S = len(SAMPLE_T)
-        tdir = np.stack([np.cos(phi), np.sin(phi)], 1)
-        X = (pm[:, None, :] + np.asarray(SAMPLE_T)[None, :, None] * self.L * tdir[:, None, :])
-        X = X[:mj].reshape(-1, 2)
-        _mj, frac, _u = self._joint_world()
+        frac = self.ell - mj
         u = frac + np.arange(mj)
         s_guess = ((u[:, None] + np.asarray(SAMPLE_T)[None, :]) * self.L).ravel()
         idx_a, s_a, _lat, ok = env.assign(X, s_guess=s_guess, window=0.008,
@@ -257,27 +338,31 @@ class FtlSimulator:
         w = np.zeros(nS)
         w[: mj * S] = ok
         # rings: the segment passing a ring gets a sample at the ring's axial position;
-        # tube samples inside a ring's thickness are covered by it
+        # tube samples inside a ring's thickness are covered by it (a segment passing two
+        # rings takes the later one)
         rt = np.zeros(self.N)
         rc = np.zeros((self.N, 2))
         rn = np.zeros((self.N, 2))
         rR = np.ones(self.N)
         rw = np.zeros(self.N)
         rk = np.full(self.N, -1)
-        tube_extra = self.tube_extra
-        for k, ring in enumerate(self.rings):
-            inside = np.abs(s - ring.s) < 0.5 * ring.thickness + 5e-4
+        nr = len(rs)
+        if nr:
+            inside = (np.abs(s[None, :] - rs[:, None]) < (rh + 5e-4)[:, None]).any(0)
             w[inside] = 0.0
-            if not mj:
-                continue
-            along = ((ring.centre[None, :] - pm[:mj]) * tdir[:mj]).sum(1) / self.L
-            sel = np.nonzero((along >= -1e-9) & (along <= 1.0 + 1e-9))[0]
-            rt[sel] = np.clip(along[sel], 0.0, 1.0)
-            rc[sel] = ring.centre
-            rn[sel] = (-ring.axis[1], ring.axis[0])
-            rR[sel] = ring.inner_radius
-            rw[sel] = 1.0
-            rk[sel] = k
+        if nr and mj:
+            pm = ev["pm"][:mj]
+            along = ((rcen[:, None, :] - pm[None, :, :]) * tdir[None, :, :]).sum(2) / self.L
+            selm = (along >= -1e-9) & (along <= 1.0 + 1e-9)
+            seg = np.nonzero(selm.any(0))[0]
+            if len(seg):
+                k = nr - 1 - np.argmax(selm[::-1, seg], axis=0)
+                rt[seg] = np.clip(along[k, seg], 0.0, 1.0)
+                rc[seg] = rcen[k]
+                rn[seg] = rnrm[k]
+                rR[seg] = rrad[k]
+                rw[seg] = 1.0
+                rk[seg] = k
         P[sl["ring_t"]] = rt
         P[sl["ring_c"]] = rc.ravel()
         P[sl["ring_n"]] = rn.ravel()
@@ -286,7 +371,7 @@ class FtlSimulator:
         self._ring_of = rk
         P[sl["samp_a"]] = env.pts[idx].ravel()
         P[sl["samp_n"]] = env.nrm[idx].ravel()
-        P[sl["samp_R"]] = env.rad[idx] + tube_extra
+        P[sl["samp_R"]] = env.rad[idx] + self.tube_extra
         P[sl["samp_w"]] = w
         self._last_s = s
         self._last_X = X
@@ -324,10 +409,7 @@ class FtlSimulator:
                 z, res = self.model.solve(z, P, reference=self.reference)
             # keep the assignment if no sample moved by more than 1 mm in the solve
             ev = self.model.evaluate(z, P, reference=self.reference)
-            phi = ev["phi"][:mj, 0]
-            tdir = np.stack([np.cos(phi), np.sin(phi)], 1)
-            Xn = (ev["pm"][:mj, None, :] + np.asarray(SAMPLE_T)[None, :, None] * self.L
-                  * tdir[:, None, :]).reshape(-1, 2)
+            Xn = self._samples(ev, mj)[0]
             if np.max(np.abs(Xn - self._last_X)) < 1e-3:
                 self._ev_cache = (z, ev)
                 break
@@ -336,8 +418,9 @@ class FtlSimulator:
             idx, _s = self._assign(P2, z, mj, ev)
             moved = np.abs(self.env.s[idx] - self.env.s[idx_prev])
             if np.all(moved < 1.5e-3) and np.array_equal(ring_of, self._ring_of):
-                # the solve's assignment stands
+                # the solve's assignment stands (``ev`` is the report at (z, P))
                 self._ring_of, self._last_s, self._last_X = ring_of, last_s, last_X
+                self._ev_cache = (z, ev)
                 break
             P = P2
             idx_prev = idx
@@ -370,28 +453,24 @@ class FtlSimulator:
             [math.cos(e[2]), math.sin(e[2])])
         if mj:
             pts = np.vstack([stub_pole[None, :], ev["pp"][:mj]])
-            tip = ev["pp"][mj - 1]
             S = len(SAMPLE_T)
-            samp_f = ev["samp_f"].ravel()[: mj * S].reshape(mj, S)
-            tdir = np.stack([np.cos(ev["phi"][:mj, 0]), np.sin(ev["phi"][:mj, 0])], 1)
-            X = (ev["pm"][:mj, None, :] + np.asarray(SAMPLE_T)[None, :, None] * self.L
-                 * tdir[:, None, :]).reshape(-1, 2)
-            del X
+            samp_f = ev["samp_f"].ravel()[: mj * S]
             # route arc length of the samples from the assignment the solve used (the body
             # moves laterally by < 1 mm in a solve)
             s_samp = self._last_s[: mj * S].reshape(mj, S)
             rf = ev["ring_f"].ravel()[:mj]
-            for k, ring in enumerate(self.rings):
+            if nr:
                 # body segment b = mj - 1 - i (head = 0): reverse the chain order
-                fk = np.where(self._ring_of[:mj] == k, rf, 0.0)
-                ring_force[k, :mj] = fk[::-1]
-                passing[k, :mj] = ((s_samp[:, 0] - 0.5 * ring.thickness <= ring.s)
-                                   & (ring.s <= s_samp[:, -1] + 0.5 * ring.thickness))[::-1]
-            samp = np.concatenate([samp_f.ravel(), rf])
+                rs, rh = self._ring_arrays()[:2]
+                mine = self._ring_of[None, :mj] == np.arange(nr)[:, None]
+                ring_force[:, :mj] = np.where(mine, rf[None, :], 0.0)[:, ::-1]
+                passing[:, :mj] = ((s_samp[None, :, 0] - rh[:, None] <= rs[:, None])
+                                   & (rs[:, None] <= s_samp[None, :, -1] + rh[:, None])
+                                   )[:, ::-1]
+            samp = np.concatenate([samp_f, rf])
             wall = float(samp.sum())
             peak = float(samp.max(initial=0.0))
             tip_s = float(s_samp[-1, -1])
-            del tip
         else:
             pts = stub_pole[None, :]
             wall = peak = 0.0

@@ -162,11 +162,12 @@ class TwinSettings:
         contact (MuJoCo impedance: dmin dmax width).
     base_kp : base slide position gain, N/m; base_force : its force limit, N (a stalled
         base is reported, not hidden).
-    tendon_max : N,
-        the tension cap (a head blocked by a wall is reported as saturated);
-        drive_damping : damping of the stiff tendon drive as a fraction of its critical
-        damping (small: a damped drive resists the joint motion of the advancing body
-        and presses it on the walls -- not quasi-static).
+    tendon_max : N, a tension at or above this is reported (``tendon_saturated``); the
+        tendon itself is a constraint of stiffness ``k_tendon`` and is not capped.
+    implicit_springs : add ``k * timestep`` to the damping of every joint spring and
+        of the base servo (MuJoCo integrates damping implicitly, springs explicitly:
+        with it each spring's step is backward Euler, stable at any stiffness; no
+        force at rest).  False only to test the instability checks.
     guide_clearance : radial clearance of the straight guide behind the entry, m.
     lock_stiffness : N m/rad added to the joints still behind the entry (the rigid stub).
     nose_corner : corner radius of the head's front, as a fraction of the body radius
@@ -174,12 +175,13 @@ class TwinSettings:
         sample sideways (no axial face), and with the fitted 8.5 mm rig clearance the
         rings protrude 8.5 mm from the pathway walls; the former 0.2 (1.5 mm) let the
         head's flat front catch the middle ring's lip on C-Gentle (docs/twin.md).
-    ring_lip_radius : m, radius of the round lip (a cylinder normal to the plane, its
-        innermost line at the ring's inner radius) that stands for a ring narrower than
-        its pathway; <= half the ring thickness: the former flat 3 mm lip with rounded
-        edges.  10 mm: the quasi-static ring is a lateral-only sample at the ring's axial
-        position (no end face), and a lip protruding 8.5 mm (the fitted rig clearance)
-        with 1.5 mm edges caught the body and stalled every full C-Gentle replay.
+    ring_funnel_angle : rad, half-angle at which a ring narrower than its pathway (the
+        paper rig: walls widened by the fitted ``paper_rig_clearance``) opens from its
+        inner radius back to the pathway wall, on both sides (20 deg).  The quasi-static
+        ring is a lateral-only sample at the ring's axial position, with no end face; a
+        lip with an end face (the former 3 mm flat lip, or a 10 mm round lip whose
+        45 deg flank the head met head-on) blocked the under-bent head on the sharp
+        channels and the body buckled behind it (docs/twin.md).
     """
 
     timestep: float = 1.0e-3
@@ -191,7 +193,7 @@ class TwinSettings:
     filter_window: float = 0.03
     sample_every: int = 4
     wall_spacing: float = 0.002
-    wall_thickness: float = 0.002
+    wall_thickness: float = 0.005
     armature: float = 1.0e-6
     segment_mass: float = 0.0005
     damping_ratio: float = 1.0
@@ -201,11 +203,11 @@ class TwinSettings:
     base_kp: float = 2.0e4
     base_force: float = 20.0
     tendon_max: float = 50.0
-    drive_damping: float = 1.0
+    implicit_springs: bool = True
     guide_clearance: float = 5.0e-5
-    lock_stiffness: float = 0.3
+    lock_stiffness: float = 20.0
     nose_corner: float = 0.6
-    ring_lip_radius: float = 0.01
+    ring_funnel_angle: float = math.radians(20.0)
 
     def halved(self) -> TwinSettings:
         """The same replay with half the time step (for convergence checks)."""
@@ -335,62 +337,62 @@ def build_mjcf(problem, *, params: TwinParams | None = None,
     # fitted paper_rig_clearance, problems with a [paper] table only)
     extra = float(getattr(params.mech, "paper_rig_clearance", 0.0) or 0.0) \
         if getattr(problem, "paper", None) else 0.0
-    # rings: two boxes each (2D), at the ring's inner radius, thickness along its axis
-    ring_spans = []                 # (centre, axis, half-thickness, lateral reach, coaxial)
-    coaxial = []
+    # rings: a ring on a tube is a narrowing of that tube's own wall chords (the ring's
+    # inner radius over its thickness, opening at ``ring_funnel_angle`` back to the
+    # pathway wall on both sides: the quasi-static ring is a lateral-only sample without
+    # an end face); a ring off every tube is a thin lip per side
+    taper = math.tan(min(max(float(st.ring_funnel_angle), math.radians(1.0)),
+                         math.radians(89.0)))
+    on_channel = {ci: [] for ci in range(len(problem.channels))}  # ci -> (ri, s, R, h)
     for ri, cp in enumerate(problem.checkpoints):
         c = np.asarray(cp.position, float)
+        h = 0.5 * float(cp.thickness)
+        best = None
+        for ci, ch in enumerate(problem.channels):
+            P = np.asarray(ch.points, float)
+            dd = np.linalg.norm(P - c, axis=1)
+            k = int(np.argmin(dd))
+            if dd[k] < 1e-3 and (best is None or dd[k] < best[0]):
+                # arc length of the ring centre on this channel (projected on its tangent)
+                s_c = float(np.asarray(ch.s, float)[k]
+                            + (c - P[k]) @ np.asarray(ch.tangents, float)[k])
+                best = (dd[k], ci, s_c)
+        if best is not None:
+            on_channel[best[1]].append((ri, best[2], float(cp.inner_radius), h))
+            continue
         ax = np.asarray(cp.axis, float)
         ax = ax / np.linalg.norm(ax)
         n_r = np.cross([0.0, 0.0, 1.0], ax)
-        h = 0.5 * float(cp.thickness)
-        # a ring coaxial with its tube (same inner radius) becomes the tube's own wall
-        # chords inside its thickness (no steps); any other ring is two straight boxes
-        rad_here = _tube_radius_at(problem, c)
-        co = rad_here is not None and abs(rad_here + extra - cp.inner_radius) < 2e-4
-        coaxial.append(co)
-        ring_spans.append((c, ax, h, float(cp.inner_radius) + extra + 3.0 * th, co))
-        if co:
-            continue
-        # a ring narrower (or wider) than its tube: on each side a capsule along the ring
-        # axis whose inner surface is at the ring's inner radius over its thickness, with
-        # rounded edges (radius = half the thickness) the body slides over
-        rl = float(st.ring_lip_radius)
         for side, sgn in (("l", 1.0), ("r", -1.0)):
             name = f"ring{ri}{side}"
             ring_geoms[ri].append(name)
-            if rl > h:     # a round lip: a cylinder normal to the plane
-                off = c + sgn * (cp.inner_radius + rl) * n_r
-                a = off - np.array([0.0, 0.0, hz])
-                b = off + np.array([0.0, 0.0, hz])
-                geoms.append(f'<geom name="{name}" class="ring" type="capsule" '
-                             f'fromto="{_fmt(a)} {_fmt(b)}" size="{rl:.9g}"/>')
-                continue
             off = c + sgn * (cp.inner_radius + h) * n_r
             a, b = off - 0.5 * h * ax, off + 0.5 * h * ax
             geoms.append(f'<geom name="{name}" class="ring" type="capsule" '
                          f'fromto="{_fmt(a)} {_fmt(b)}" size="{h:.9g}"/>')
 
-    def ring_of(p):
-        for ri, (c, ax, h, reach, _co) in enumerate(ring_spans):
-            dp = p - c
-            along = float(dp @ ax)
-            if abs(along) <= h + 1e-9 and np.linalg.norm(dp - along * ax) <= reach:
-                return ri
-        return -1
-
-    # channel walls
+    # channel walls (and the rings on them)
     n_wall = 0
     for ci, ch in enumerate(problem.channels):
         s = np.asarray(ch.s, float)
         npts = max(2, int(math.ceil((s[-1] - s[0]) / st.wall_spacing)) + 1)
         grid = list(np.linspace(s[0], s[-1], npts))
-        for cp in problem.checkpoints:   # wall breaks exactly at ring faces
-            if np.isfinite(cp.s) and s[0] < cp.s < s[-1]:
-                grid += [cp.s - 0.5 * cp.thickness, cp.s + 0.5 * cp.thickness]
+        rings_here = on_channel[ci]
+        for _ri, s_r, R_r, h in rings_here:   # wall breaks exactly at ring faces
+            reach = max(0.0, float(np.interp(s_r, s, np.asarray(ch.radius, float)))
+                        + extra - R_r) / taper
+            for x in (s_r - h - reach, s_r - h, s_r + h, s_r + h + reach):
+                if s[0] < x < s[-1]:
+                    grid.append(x)
         grid = np.unique(np.asarray(grid))
         pts, tan, rad = _resample(ch, grid)
         rad = rad + extra
+        owner = np.full(len(grid), -1)        # ring owning the wall at each grid point
+        for ri, s_r, R_r, h in rings_here:
+            prof = R_r + taper * np.maximum(np.abs(grid - s_r) - h, 0.0)
+            take = (prof < rad + 1e-9) | (np.abs(grid - s_r) <= h + 1e-9)
+            rad = np.where(take, np.minimum(rad, prof), rad)
+            owner = np.where(take, ri, owner)
         nl = np.cross(np.array([0.0, 0.0, 1.0])[None, :], tan)
         for sgn, side in ((1.0, "l"), (-1.0, "r")):
             w = pts + sgn * rad[:, None] * nl
@@ -401,12 +403,11 @@ def build_mjcf(problem, *, params: TwinParams | None = None,
                 if behind[k] or other[k]:
                     continue
                 side_n = sgn * nl[k]
-                ri = ring_of(mids[k])
+                ri = int(owner[k]) if owner[k] == owner[k + 1] else -1
                 if ri >= 0:
-                    if coaxial[ri]:
-                        name = f"ring{ri}{side}{k}"
-                        ring_geoms[ri].append(name)
-                        geoms.append(_box_xml(name, w[k], w[k + 1], -side_n, th, hz, "ring"))
+                    name = f"ring{ri}{side}{k}"
+                    ring_geoms[ri].append(name)
+                    geoms.append(_box_xml(name, w[k], w[k + 1], -side_n, th, hz, "ring"))
                     continue
                 geoms.append(_box_xml(f"w{ci}{side}{k}", w[k], w[k + 1], -side_n, th, hz,
                                       "wall"))
@@ -474,12 +475,16 @@ def build_mjcf(problem, *, params: TwinParams | None = None,
 
     eqs = "".join(f'<joint joint1="b{j}" joint2="a{j}" polycoef="0 1 0 0 0" '
                   'solref="0.002 1"/>' for j in range(N))
+    # critical damping plus kp dt (backward Euler of the stiff position servo)
+    base_kv = 2 * math.sqrt(st.base_kp * 10 * st.segment_mass) \
+        + (st.base_kp * st.timestep if st.implicit_springs else 0.0)
     acts = (f'<actuator><position name="base_act" joint="slide" kp="{st.base_kp:.9g}" '
             f'forcerange="{-st.base_force:.9g} {st.base_force:.9g}" '
-            f'kv="{2 * math.sqrt(st.base_kp * 10 * st.segment_mass):.9g}"/></actuator>')
-    # the tendon's damping (rank one: along its length, MuJoCo integrates it implicitly);
-    # its coefficients (the eq. (1) moment arms) are set during the replay
-    tendon = ('<tendon><fixed name="tdn" damping="0">'
+            f'kv="{base_kv:.9g}"/></actuator>')
+    # the held tendon: a one-sided limit constraint whose coefficients (the eq. (1)
+    # moment arms), limit and softness are set during the replay (TwinSim._tendon_update)
+    tendon = ('<tendon><fixed name="tdn" damping="0" limited="true" range="-1000 1000" '
+              'solreflimit="-1000 -63" solimplimit="0.999 0.999 0.001">'
               + "".join(f'<joint joint="a{j}" coef="0"/><joint joint="b{j}" coef="0"/>'
                         for j in range(N)) + "</fixed></tendon>")
     g = problem.gravity
@@ -489,7 +494,9 @@ def build_mjcf(problem, *, params: TwinParams | None = None,
     xml = f"""<mujoco model="jammingsnake-twin">
 <compiler angle="radian" autolimits="true"/>
 <option timestep="{st.timestep:.9g}" gravity="{_fmt(grav)}" integrator="implicitfast"
-        cone="elliptic" solver="Newton" iterations="100" tolerance="1e-10"/>
+        cone="elliptic" solver="Newton" iterations="100" tolerance="1e-10">
+  <flag autoreset="disable"/>
+</option>
 <size memory="32M"/>
 <default>
   <joint armature="{st.armature:.9g}"/>
@@ -625,6 +632,8 @@ class TwinSim:
         self.base_act = nid(obj.mjOBJ_ACTUATOR, "base_act")
         self.tdn = nid(obj.mjOBJ_TENDON, "tdn")
         self.tdn_wrap = int(m.tendon_adr[self.tdn]) + np.arange(2 * N)   # a0 b0 a1 b1 ...
+        self._lim_tendon = int(mj.mjtConstraint.mjCNSTR_LIMIT_TENDON)
+        self._tendon_d = 0.999       # impedance of the tendon constraint (solimplimit)
         self._fric = np.zeros(m.nv)
         self.fric_scale = 1.0
         self.geom_seg = np.full(m.ngeom, -1, dtype=int)
@@ -659,6 +668,7 @@ class TwinSim:
         self._weight = 0.0
         self._buf = np.zeros(6)
         self._steps = 0
+        self._last_time = 0.0
         self.base_target = 0.0
         self.inserted = 0          # slots deployed (integer after each advance)
         # tendon state: tension T >= 0 on side sigma; steering of the k head joints
@@ -737,46 +747,19 @@ class TwinSim:
         self._update_damping()
 
     def _update_damping(self) -> None:
-        """Joint damping at ``damping_ratio`` of critical for the current stiffness,
-        including the tendon drive's while it pulls (quasi-static settling)."""
+        """Joint damping at ``damping_ratio`` of critical for the current stiffness
+        (quasi-static settling), plus ``k dt`` (backward Euler, see below)."""
         kd = self.kh.copy()
-        damp = 2.0 * self.st.damping_ratio * np.sqrt(kd * self.hinge_inertia)
+        dt = float(self.m.opt.timestep)
+        # critical damping plus k dt: MuJoCo integrates damping implicitly but springs
+        # explicitly; the extra k dt turns each spring's step into a backward-Euler one
+        # (unconditionally stable; no force at rest, so the statics are unchanged)
+        damp = 2.0 * self.st.damping_ratio * np.sqrt(kd * self.hinge_inertia) \
+            + (kd * dt if self.st.implicit_springs else 0.0)
         self.m.dof_damping[self.va] = damp
         self.m.dof_damping[self.vb] = damp
-        # the taut tendon is one stiff spring along its length (rank one, k_tendon times
-        # the eq. (1) arms): damp that mode alone, critically (a per-joint damping of its
-        # stiffness over-damps the soft joint modes: the head crept at 0.8 deg/s after a
-        # steer and the statics were off by 6 % of the tendon torque)
-        arm = np.zeros(self.N)
-        ct = 0.0
-        if self.steer_on and self.T > 0.0:
-            q = self.joint_angles()
-            arm = self._coupling() * np.maximum(
-                self.spec.cap_radius * np.sin(self.spec.tendon_polar - 0.5 * self.sigma * q),
-                0.0)
-            jj = float(2.0 * np.sum(arm * arm))
-            if jj > 0.0:
-                ct = (2.0 * self.st.drive_damping
-                      * math.sqrt(float(self.mech.k_tendon) * self.hinge_inertia / jj))
-        self.m.wrap_prm[self.tdn_wrap] = np.repeat(arm, 2)
-        self.m.tendon_damping[self.tdn] = ct
 
     # ---- loads applied every step -----------------------------------------
-    def _tendon_torques(self) -> np.ndarray:
-        """(N,) generalised tendon torque on every joint, N m: tension T on the head
-        joints, tendon_coupling * T on the other deployed joints (the quasi-static
-        model's steering law), times the exact eq. (1) moment arm of the active tendon
-        ``-dl/dq = sigma r sin(alpha - sigma q / 2)`` (it vanishes at q = 2 alpha, where the
-        caps touch at the tendon channel: 15 deg for the prototype)."""
-        if self.T <= 0.0:
-            return np.zeros(self.N)
-        tc = self._coupling()
-        q = self.joint_angles()
-        arm = self.spec.cap_radius * np.sin(self.spec.tendon_polar - 0.5 * self.sigma * q)
-        # beyond q = 2 alpha the outlets touch: the arm is zero, never negative (a negative
-        # arm would let the tendon push the joint further open past the cap contact)
-        return self.sigma * self.T * tc * np.maximum(arm, 0.0)
-
     def _coupling(self) -> np.ndarray:
         """(N,) share of the tension acting on each joint: ``tendon_coupling`` (1: the
         tendon is anchored in the tip and runs through every deployed joint) on the
@@ -788,21 +771,63 @@ class TwinSim:
         r, a = self.spec.cap_radius, self.spec.tendon_polar
         return 2 * r * (1 - np.cos(a - self.sigma * np.asarray(q, float) / 2))
 
-    def _steer_update(self) -> None:
-        """Tendon tension of the length-controlled tendon (the quasi-static model's law,
-        docs/mechanics.md "tendon drive"): ``T = k_tendon sp(sum_i c_i (l(q_i) - l(0)) +
-        pull)`` while its motor holds it (``steer_on``), capped at ``tendon_max``."""
+    def _tendon_update(self) -> None:
+        """Set the held tendon's constraint for the coming step (the quasi-static model's
+        law, docs/mechanics.md "tendon drive": ``T = k_tendon sp(x)``, ``x = sum_i c_i
+        (l(q_i) - l(0)) + pull``, eq. (1) lengths, while its motor holds it).
+
+        MuJoCo sees it as a one-sided tendon-limit constraint ``x <= 0`` (slack: no
+        force), linearised at the current bends: the fixed tendon's coefficients are the
+        eq. (1) arms ``dx/dq_j = -sigma c_j r sin(alpha - sigma q_j / 2)`` (zero, never
+        negative, past 15 deg, where the outlets touch) on both hinges of each joint,
+        its upper limit ``sum_j (dx/dq_j) q_j - x``.  The constraint's softness is set so
+        that its static stiffness is exactly ``k_tendon`` (MuJoCo: force / violation =
+        k / ((1 - d) w) for solref = (-k, -b), impedance d and inverse weight w; w is set
+        to the tendon's real inverse inertia ``J M^-1 J^T``).  A constraint is solved
+        implicitly with the contacts; the former explicit tension (k_tendon r^2 / I ~
+        (1500 rad/s)^2 per joint at a 1 ms step) rang between slack and the 50 N cap and
+        blew up the sharp-channel replays (docs/twin.md)."""
+        m = self.m
         if not self.steer_on:
+            m.wrap_prm[self.tdn_wrap] = 0.0
+            m.tendon_range[self.tdn] = (-1.0e3, 1.0e3)
             return
+        q = self.joint_angles()
+        g = -self.sigma * self._coupling() * np.maximum(
+            self.spec.cap_radius * np.sin(self.spec.tendon_polar - 0.5 * self.sigma * q), 0.0)
+        x = self._stretch()
+        m.wrap_prm[self.tdn_wrap] = np.repeat(g, 2)
+        m.tendon_range[self.tdn] = (-1.0e3, float(g @ q) - x)
+        J = np.zeros(m.nv)
+        J[self.va] = g
+        J[self.vb] = g
+        MJ = np.zeros(m.nv)
+        self.mj.mj_solveM(m, self.d, MJ.reshape(1, -1), J.reshape(1, -1))
+        w = max(float(J @ MJ), 1e-9)
+        k = float(self.mech.k_tendon) * (1.0 - self._tendon_d) * w
+        m.tendon_invweight0[self.tdn] = w
+        m.tendon_solref_lim[self.tdn] = (-k, -2.0 * math.sqrt(k))
+
+    def _read_tension(self) -> None:
+        """Tension (N) of the held tendon: the force of its limit constraint."""
+        d = self.d
+        T = 0.0
+        if self.steer_on and d.nefc:
+            rows = np.nonzero((d.efc_type[:d.nefc] == self._lim_tendon)
+                              & (d.efc_id[:d.nefc] == self.tdn))[0]
+            if rows.size:
+                T = max(float(np.sum(d.efc_force[rows])), 0.0)
+        self.T = T
+        self.max_tension = max(self.max_tension, T)
+
+    def _stretch(self) -> float:
+        """m, stretch of the held tendon: ``sum_i c_i (l(q_i) - l(0)) + pull`` (> 0 taut)."""
         c = self._coupling()
         x = float(np.sum(c * (self._passage(self.joint_angles()) - self._passage(0.0))))
-        x += self.tendon_pull
-        self.T = min(float(self.mech.k_tendon) * max(x, 0.0), self.st.tendon_max)
-        self.max_tension = max(self.max_tension, self.T)
+        return x + self.tendon_pull
 
     def _apply_loads(self, fric: bool = True) -> None:
-        """Dead loads on the body: the tendon torques (on both hinges of each rolling
-        joint, so the rolling constraint is not loaded) and the FJM channel friction of
+        """Dead loads on the body: the FJM channel friction of
         the FJMs sliding through the body now (force at the joint contact point plus
         the couple of the channel's lateral offset, as in the quasi-static model);
         friction direction -1 = the body moves forward over the FJM."""
@@ -812,9 +837,6 @@ class TwinSim:
             if self.sliders:
                 self._friction_into(self._fric)
         d.qfrc_applied[:] = self._fric
-        tau = self._tendon_torques()
-        d.qfrc_applied[self.va] += tau
-        d.qfrc_applied[self.vb] += tau
 
     def _friction_into(self, out: np.ndarray) -> None:
         """Add the generalised forces of the FJM channel friction to ``out`` (nv,)."""
@@ -848,7 +870,11 @@ class TwinSim:
         bad = {name: int(d.warning[int(getattr(self.mj.mjtWarning, name))].number)
                for name in _FATAL_WARNINGS}
         bad = {k: v for k, v in bad.items() if v}
-        finite = bool(np.all(np.isfinite(d.qpos)) and np.all(np.isfinite(d.qvel)))
+        finite = bool(np.all(np.isfinite(d.qpos)) and np.all(np.isfinite(d.qvel))
+                      and np.all(np.abs(d.qacc) < 1e10))
+        if d.time < self._last_time - 1e-12:      # MuJoCo reset the state (belt and braces:
+            bad["time went back (reset)"] = 1     # autoreset is disabled in the MJCF)
+        self._last_time = float(d.time)
         if bad or not finite:
             raise TwinInstabilityError(
                 f"MuJoCo replay became unstable at t = {d.time:.3f} s during "
@@ -924,15 +950,14 @@ class TwinSim:
         for k in range(n):
             if on_step is not None:
                 on_step(k)
-            self._steer_update()
-            if self.steer_on and k % 4 == 0:
-                self._update_damping()
+            self._tendon_update()
             self._apply_loads(fric=(k % 4 == 0))
             mj.mj_step(self.m, self.d)
+            self._read_tension()
             self._steps += 1
             if self._steps % self.st.sample_every == 0:
                 self._record()
-            if k % 50 == 0:
+            if k % 5 == 0:
                 self._check()
         self._check()
 

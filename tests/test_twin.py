@@ -76,24 +76,44 @@ def test_rolling_joints_reproduce_the_kinematics_chain(c_gentle):
     assert np.max(np.abs(ours - fk.points[:, :2])) < 1e-9
 
 
-def test_ring_geoms_replace_the_wall_inside_each_ring(c_gentle):
+def test_rings_narrow_the_pathway_with_a_funnel_and_no_end_face(c_gentle):
+    """Every ring is a narrowing of its tube's wall chords: at the ring's inner radius
+    over its thickness, opening at ``ring_funnel_angle`` to the widened pathway wall of
+    the paper rig (no end face the head could meet head-on, as the quasi-static ring,
+    a lateral-only sample); plain wall boxes only outside the funnel."""
     import mujoco
     sim = twin.make_sim(c_gentle)
-    m = sim.m
+    m, st = sim.m, sim.st
+    extra = sim.mech.paper_rig_clearance
+    assert extra > 0.0                                # a [paper] problem: rig widened
     for ri, cp in enumerate(c_gentle.checkpoints):
         ids = np.nonzero(sim.geom_ring == ri)[0]
-        assert len(ids) >= 2, cp.name
         ax = np.asarray(cp.axis, float)
+        h = 0.5 * cp.thickness
+        reach = extra / math.tan(st.ring_funnel_angle)
+        lat, along = [], []
         for g in ids:
-            rel = m.geom_pos[g] - cp.position
-            assert abs(rel @ ax) <= 0.5 * cp.thickness + 1e-9
-        # no plain wall box has its centre inside the ring's axial span
+            face = sim.d.geom_xpos[g] - m.geom_size[g][1] * sim.d.geom_xmat[g].reshape(3, 3)[:, 1]
+            rel = face - cp.position
+            al = float(rel @ ax)
+            along.append(al)
+            lat.append(float(np.linalg.norm(rel - al * ax)))
+        lat, along = np.array(lat), np.array(along)
+        inside = np.abs(along) <= h
+        assert inside.sum() >= 2, cp.name                 # both sides inside the thickness
+        assert np.allclose(lat[inside], cp.inner_radius, atol=5e-5), cp.name
+        assert lat.min() >= cp.inner_radius - 5e-5
+        # (on the arc the outer wall is longer than the centreline by (R + y) / R <= 1.4)
+        assert np.abs(along).max() <= 1.4 * (h + reach) + st.wall_spacing
+        # the funnel opens back to the pathway wall (lateral offsets from the ring axis
+        # line: the middle ring sits on the arc, so allow the arc's sagitta)
+        assert lat.max() == pytest.approx(cp.inner_radius + extra, abs=3e-3), cp.name
         for g in range(m.ngeom):
             name = mujoco.mj_id2name(m, mujoco.mjtObj.mjOBJ_GEOM, g) or ""
             if name.startswith("w"):
-                rel = m.geom_pos[g] - cp.position
-                lateral = np.linalg.norm(rel - (rel @ ax) * ax)
-                assert not (abs(rel @ ax) < 0.5 * cp.thickness - 1e-6 and lateral < 0.012)
+                rel = sim.d.geom_xpos[g] - cp.position
+                assert not (abs(rel @ ax) < h + 0.5 * reach
+                            and np.linalg.norm(rel - (rel @ ax) * ax) < 0.03), (cp.name, name)
 
 
 # ---------------------------------------------------------------------------- statics
@@ -173,7 +193,10 @@ def test_moving_average_filter_is_centred_and_keeps_the_mean():
 
 # ---------------------------------------------------------------------------- hygiene
 def test_instability_warning_fails_the_replay(c_gentle):
-    st = twin.TwinSettings(timestep=0.02, sample_every=1)
+    """A 20 ms step with explicit springs (no backward-Euler damping) blows up in cycle
+    1: MuJoCo's warning counters (autoreset disabled, so the bad state is not hidden by
+    a reset) fail the replay, with no forces."""
+    st = twin.TwinSettings(timestep=0.02, sample_every=1, implicit_springs=False)
     cyc = twin.default_cycles(c_gentle.reference_bends())[:2]
     res = twin.simulate(c_gentle, mode="fjm", cycles=cyc, settings=st)
     assert res.status == "unstable"

@@ -62,8 +62,12 @@ Formulation
   neighbouring cycles; ``local_rounds``), each screened by a warm-started NLP (the
   feasible bends of that partition nearest the warm start: the force model is zero
   there) and scored by its simulation; the best one is refined
-  (``SimulatedForceModel.refine_top``).  The warm start is the search path or the
-  designed centre line, whichever the simulation predicts lower.
+  (``SimulatedForceModel.refine_top``).  Two starts are explored this way, the search
+  path and the designed centre line (when it is a valid plan), and the better result
+  is kept: the simulated force is rugged (a 0.75 deg step can raise it 30x), so the
+  local optimum depends on the start (s_sharp: 320 mN from the search path, 194 mN
+  from the centre line).  Finite differences re-simulate only the cycles from the
+  perturbed one on (:class:`CheckpointedSimulation`).
   ``partitions="exhaustive"`` enumerates every composition.  Measured on S-sharp
   under the CasADi core (session 1, ``bench/plan.md`` history): the DP alone (3
   candidates) is far from the exhaustive optimum (1490 candidates); the local
@@ -702,14 +706,21 @@ class CheckpointedSimulation:
                 self._ci = v
 
             def _copy(self):
-                recs, snaps = self.records, self.snaps
-                self.records, self.snaps = [], None
                 memo = {id(o): o for o in (self.model, self.env, self.env.rings, self.spec,
                                            self.params)}
-                try:
-                    return copy.deepcopy(self, memo)
-                finally:
-                    self.records, self.snaps = recs, snaps
+                new = object.__new__(type(self))
+                for k, v in self.__dict__.items():
+                    if k == "records":
+                        v = []
+                    elif k == "snaps":
+                        v = None
+                    try:
+                        new.__dict__[k] = copy.deepcopy(v, memo)
+                    except (TypeError, ValueError):
+                        # a lazily built native cache (e.g. compiled-kernel pointers into
+                        # this simulator's own buffers): the copy builds its own
+                        pass
+                return new
 
         sim = _Snapshotting(self.spec, self.env, np.asarray(signed, float), cycles,
                             self.mode, self.params, record_rects=False)
@@ -792,6 +803,7 @@ class SimulatedForceModel(MechanicsForceModel):
         self._ctx = (tuple([1] * self.n), "ES1")
         self._cache: dict = {}
         self._lin = None
+        self._resume_verified = False
         self.stats = {"simulations": 0, "time_s": 0.0, "linearisations": 0}
         self.build_time_s = time.perf_counter() - t0
 
@@ -810,16 +822,20 @@ class SimulatedForceModel(MechanicsForceModel):
         hit = self._cache.get(key)
         if hit is not None:
             return hit[0].copy(), hit[1], hit[2]
-        from . import mechanics
         th, g = split_bends(b, 2)
         order = (strategy_order(strat, self.problem.robot.fjm_count)
                  if self.mode == "fjm" else ())
         cycles = cycles_from_bends(b, part, 2, order)
         t0 = time.perf_counter()
-        pred = mechanics.simulate(self.problem, th, g, cycles, mode=self.mode,
-                                  strategy=strat if self.mode == "fjm" else "ES1",
-                                  record_rects=False)
-        self.stats["simulations"] += 1
+        n0 = PREDICT_STATS["simulations"]
+        # through predict()'s memo: the discrete choices and the plan stage simulate the
+        # same plans again (choose_by_simulation's ES1 runs, the naive plan)
+        pred = predict(self.problem, th, g, cycles, mode=self.mode,
+                       strategy=strat if self.mode == "fjm" else "ES1", record_rects=False)
+        if pred is None:
+            raise SolveFailedError(f"the mechanics model could not simulate a plan of "
+                                   f"{self.problem.name}.", status="simulation_failed")
+        self.stats["simulations"] += PREDICT_STATS["simulations"] - n0
         self.stats["time_s"] += time.perf_counter() - t0
         sp = np.zeros(self.K)
         for r in pred.steps:
@@ -881,7 +897,9 @@ class SimulatedForceModel(MechanicsForceModel):
             if ck is not None:
                 # only cycles c.. are simulated again (the states before do not change)
                 t0 = time.perf_counter()
-                f1, m1 = _stage_summary(ck.resume(c, bp, self._cycles(bp)), K)
+                f1, m1, ok = self._resume_checked(ck, c, bp)
+                if not ok:
+                    ck = None
                 self.stats["resumed"] = self.stats.get("resumed", 0) + 1
                 self.stats["time_s"] += time.perf_counter() - t0
             else:
@@ -926,6 +944,31 @@ class SimulatedForceModel(MechanicsForceModel):
             self.stats["checkpoint_mismatch"] = self.stats.get("checkpoint_mismatch", 0) + 1
             return None
         return ck
+
+    def _resume_checked(self, ck, c, bp):
+        """(stage peaks, mean) of bends ``bp`` resumed from checkpoint ``c``; the first
+        resume of this model is compared with a full simulation (rel. 1e-4) and any
+        difference or error switches checkpoints off (counted in ``stats``)."""
+        K = self.K
+        try:
+            f1, m1 = _stage_summary(ck.resume(c, bp, self._cycles(bp)), K)
+        except Exception:  # noqa: BLE001 - e.g. a simulator state that cannot be copied
+            self.use_checkpoints = False
+            self.stats["checkpoint_error"] = self.stats.get("checkpoint_error", 0) + 1
+            f1, m1, _ = self.simulate(bp)
+            return f1, m1, False
+        if not self._resume_verified:
+            fs, ms, _ = self.simulate(bp)
+            # the resumed run re-solves the checkpoint's state once (run() starts with a
+            # "start" state): measured differences <= 1e-7 mN peak, 2e-4 mN mean
+            if (np.max(np.abs(fs - f1)) > 1e-4 * max(1.0, float(np.max(fs))) + 1e-3
+                    or abs(ms - m1) > 1e-4 * max(1.0, ms) + 1e-3):
+                self.use_checkpoints = False
+                self.stats["checkpoint_mismatch"] = self.stats.get("checkpoint_mismatch",
+                                                                   0) + 1
+                return fs, ms, False
+            self._resume_verified = True
+        return f1, m1, True
 
     def screening_values(self, bends, partition, strategy):
         """A zero force model centred at ``bends`` (only the proximal term): screening
@@ -1368,7 +1411,9 @@ class ChainNLP:
             max_outer = getattr(fm, "max_outer", 10)
         fm.set_context(partition, strategy)
         seq = fm.sequential
-        b0 = self.bends_of(x)
+        # forces are evaluated at the bends snapped to exactly equal bends per cycle (the
+        # plan's own bends, so later simulations of the plan are memo hits)
+        b0 = self.project(self.bends_of(x), partition)
         fpar = fm.values(b0, partition, strategy) if fparams is None else np.asarray(fparams)
         P_reg, lb, ub, key = self.regions.assign(self.samples_of(x))
         t_total = 0.0
@@ -1391,7 +1436,8 @@ class ChainNLP:
             # the start's true merit only matters for a feasible start (an infeasible
             # one accepts the first feasible solve): not evaluated otherwise (the true
             # force costs 4-160 ms per evaluation)
-            merit = self._true_merit(x, P_reg, fpar) if start_feasible else float("nan")
+            merit = (self._true_merit(x, P_reg, fpar, partition) if start_feasible
+                     else float("nan"))
         outer_done = 0
         relin = False
         trials: list = []     # (model merit, true merit, step rad) of every trial step
@@ -1437,8 +1483,8 @@ class ChainNLP:
             # trust-region acceptance on the true force
             p = np.concatenate([P_t.reshape(-1, order="F"), np.ravel(fpar)])
             pred = float(self._eval(x=x_try, p=p)["J"])
-            b_new = self.bends_of(x_try)
-            new_merit = self._true_merit(x_try, P_t, None)
+            b_new = self.project(self.bends_of(x_try), partition)
+            new_merit = self._true_merit(x_try, P_t, None, partition)
             step = float(np.max(np.abs(b_new - b0))) if b_new.size else 0.0
             if fparams is None or _outer > 0:   # a real linearisation (not screening)
                 trials.append((pred, new_merit, step))
@@ -1474,7 +1520,7 @@ class ChainNLP:
         lbx, ubx, lbg, ubg = self._bounds(partition, lb, ub)
         viol = self._violations(x, gval, lbx, ubx, lbg, ubg, skip=("epi",) if seq else ())
         if seq:
-            f, mean = fm.true_forces(self.bends_of(x))
+            f, mean = fm.true_forces(self.project(self.bends_of(x), partition))
             obj = self.w.peak * float(np.max(f)) + self.w.mean * mean + float(out["rest"])
         else:
             f = np.asarray(out["f"]).ravel()
@@ -1493,9 +1539,13 @@ class ChainNLP:
     mu0 = 3e3
     tol_merit = 0.05
 
-    def _true_merit(self, x, P_reg, fpar) -> float:
-        """Objective with the true (not linearised) force of a sequential model."""
-        f, mean = self.force_model.true_forces(self.bends_of(x))
+    def _true_merit(self, x, P_reg, fpar, partition=None) -> float:
+        """Objective with the true (not linearised) force of a sequential model (at the
+        bends snapped to ``partition`` when given)."""
+        b = self.bends_of(x)
+        if partition is not None:
+            b = self.project(b, partition)
+        f, mean = self.force_model.true_forces(b)
         p = np.concatenate([P_reg.reshape(-1, order="F"),
                             np.zeros(self._fparam_n) if fpar is None else np.ravel(fpar)])
         rest = float(self._eval(x=x, p=p)["rest"])
@@ -2021,7 +2071,7 @@ def optimize(problem, search_result=None, mode: str = "fjm", solver: str = "ipop
 
 #: memo of :func:`predict`: key -> (problem, Prediction); bounded (oldest dropped first)
 _PREDICT_CACHE: dict = {}
-_PREDICT_CACHE_SIZE = 64
+_PREDICT_CACHE_SIZE = 256
 #: predict() calls and how many were answered from the memo (for the benchmark)
 PREDICT_STATS = {"calls": 0, "hits": 0, "simulations": 0, "time_s": 0.0}
 
@@ -2158,7 +2208,7 @@ def predict(problem, bends, directions, cycles, *, mode: str = "fjm", strategy: 
     """
     PREDICT_STATS["calls"] += 1
     key = _predict_key(problem, bends, directions, cycles, mode, strategy)
-    for rr in ((True,) if record_rects else (False, True)):
+    for rr in ((True,) if record_rects else (True, False)):
         hit = _PREDICT_CACHE.get(key + (rr,))
         if hit is not None and hit[0] is problem:
             PREDICT_STATS["hits"] += 1

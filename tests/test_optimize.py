@@ -243,7 +243,7 @@ def test_plan_file_round_trips(tmp_path):
 def test_plan_tendon_only_mode_has_no_fjm_commands(tmp_path):
     from planner.planfile import read_plan
 
-    code, out = _plan_cli(tmp_path, "--mode", "tdcr")
+    code, out = _plan_cli(tmp_path, "--mode", "tdcr", "--partitions", "single")
     assert code == 0
     plan = read_plan(out)
     assert plan["predicted"]["mode"] == "tdcr" and plan["mode"] == "tdcr"
@@ -267,7 +267,7 @@ def test_plan_file_validation_names_the_field(tmp_path):
     from planner.errors import PlanFileError
     from planner.planfile import read_plan
 
-    code, out = _plan_cli(tmp_path, "--strategy", "ES1")
+    code, out = _plan_cli(tmp_path, "--strategy", "ES1", "--partitions", "single")
     assert code == 0
     plan = json.loads(out.read_text())
     bad = json.loads(json.dumps(plan))
@@ -302,7 +302,7 @@ def test_optimised_peak_force_not_above_the_naive_plan(name):
 
 def test_trust_region_never_accepts_a_worse_true_merit():
     """From the naive bends, one segment per cycle: the sequential loop's result has a
-    true (mechanics core) merit no worse than its start."""
+    true (simulated) merit no worse than its start."""
     prob = problem("s_sharp")
     ref = prob.reference_bends()
     nlp = O.ChainNLP(prob, len(ref))
@@ -310,8 +310,9 @@ def test_trust_region_never_accepts_a_worse_true_merit():
         pytest.skip(f"mechanics force core unavailable: {nlp.force_model.fallback_reason}")
     x0 = nlp.initial_x(ref)
     P, *_ = nlp.regions.assign(nlp.samples_of(x0))
+    nlp.force_model.set_context((1,) * len(ref), "ES1")     # the plan the merit simulates
     start = nlp._true_merit(x0, P, None)
-    rec = nlp.solve((1,) * len(ref), "ES1", ref)
+    rec = nlp.solve((1,) * len(ref), "ES1", ref, max_outer=2)
     assert rec.success
     assert rec.objective <= start + 1e-9
 

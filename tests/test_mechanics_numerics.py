@@ -149,16 +149,16 @@ def test_compiled_newton_driver_equals_the_python_loop_on_shifted_steps(monkeypa
     assert _fast_ready(prob.robot, n, len(prob.checkpoints))
     model = _model(prob.robot, n, len(prob.checkpoints))
     num = model._numeric()
-    real = model.solve
+    real = num.solve_report
     shifted = []
 
-    def recording(z0, p, *a, **kw):
-        out = real(z0, p, *a, **kw)
-        if not kw.get("reference") and num.last_info.get("shifts", 0) > 0:
-            shifted.append((np.array(z0), np.array(p), out))
+    def recording(z0, p, *a):
+        out = real(z0, p, *a)
+        if out is not None and num.last_info.get("shifts", 0) > 0:
+            shifted.append((np.array(z0), np.array(p), out[:2]))
         return out
 
-    monkeypatch.setattr(model, "solve", recording)
+    monkeypatch.setattr(num, "solve_report", recording)
     simulate(prob, np.abs(sb), np.where(sb >= 0, 0.0, math.pi), mode="tdcr",
              params=load_params(), record_rects=False)
     monkeypatch.undo()

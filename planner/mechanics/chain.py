@@ -735,15 +735,107 @@ def assign_state_kernel():
     return _KERNELS[1]
 
 
-def _newton_source(model) -> str:
-    """The driver of :data:`_NEWTON_C` for ``model`` (its sizes filled in)."""
+#: C source of one state's compiled steps (FtlSimulator.solve_state's fast path), in the
+#: model library after :data:`_NEWTON_C` and :data:`_ASSIGN_C`: the report (``report_c``,
+#: C-order outputs in one buffer), report + sample assignment, and solve + report + the
+#: largest sample displacement since the assignment.
+_STATE_C = r"""
+#define JS_RSZARG @RSZARG@
+#define JS_RSZRES @RSZRES@
+#define JS_RSZIW @RSZIW@
+#define JS_NOUT @NOUT@
+#define JS_PM @PMOFF@
+#define JS_PHI @PHIOFF@
+static const long long js_rep_off[JS_NOUT] = {@REPOFF@};
+
+static void js_report(const double *z, const double *p, double *buf, double *w) {
+  const casadi_real *arg[JS_RSZARG];
+  casadi_real *res[JS_RSZRES];
+  casadi_int iw[JS_RSZIW + 1];
+  arg[0] = z; arg[1] = p;
+  for (int k = 0; k < JS_NOUT; ++k) res[k] = buf + js_rep_off[k];
+  report_c(arg, res, iw, w, 0);
+}
+
+/* max |X_new - lastX| over the mj S body samples of the report in buf (NaN if any is) */
+static double js_moved(int mj, int S, const double *tl, const double *buf,
+                       const double *lastX) {
+  const double *pm = buf + JS_PM, *phi = buf + JS_PHI;
+  double m = 0.0;
+  for (int i = 0; i < mj; ++i) {
+    double c = cos(phi[i]), sn = sin(phi[i]);
+    for (int j = 0; j < S; ++j) {
+      int a = i * S + j;
+      double dx = fabs((pm[2 * i] + tl[j] * c) - lastX[2 * a]);
+      double dy = fabs((pm[2 * i + 1] + tl[j] * sn) - lastX[2 * a + 1]);
+      if (dx != dx) return dx;
+      if (dy != dy) return dy;
+      if (dx > m) m = dx;
+      if (dy > m) m = dy;
+    }
+  }
+  return m;
+}
+
+CASADI_SYMBOL_EXPORT int jsnake_state_work(void) {
+  return jsnake_newton_work() + @RSZW@ + 8;
+}
+
+/* jsnake_newton, then the report at the solution into buf and, into info[4], the
+   largest sample displacement from lastX (mj S samples of offsets tl). */
+CASADI_SYMBOL_EXPORT int jsnake_solve_report(const double *z0, const double *p, double tol,
+                                             int max_iter, double *zo, double *info,
+                                             double *wk, double *buf, int mj, int S,
+                                             const double *tl, const double *lastX) {
+  int rc = jsnake_newton(z0, p, tol, max_iter, zo, info, wk);
+  if (rc) return rc;
+  js_report(zo, p, buf, wk + jsnake_newton_work());
+  info[4] = js_moved(mj, S, tl, buf, lastX);
+  return 0;
+}
+
+/* The report at (z, P) into buf, then jsnake_assign_state on its geometry.  ctx: the
+   pointers (T, tl, s, pts, tan, nrm, rad, valid, rs, rh, rcen, rnrm, rrad, off) and the
+   integers (N, S, k, M, nr) as 64-bit words; dctx = (L, tube_extra). */
+CASADI_SYMBOL_EXPORT int jsnake_report_assign(const double *z, double *P, double *buf,
+                                              double *wk, const long long *ctx,
+                                              const double *dctx, int mj, double frac,
+                                              long long *idx, double *so, double *X,
+                                              long long *ring_of) {
+  js_report(z, P, buf, wk);
+  const double **c = (const double **)ctx;
+  return jsnake_assign_state(mj, (int)ctx[14], (int)ctx[15], c[0], c[1], frac, dctx[0],
+                             buf + JS_PM, buf + JS_PHI, (int)ctx[16], (int)ctx[17], c[2],
+                             c[3], c[4], c[5], c[6], (const unsigned char *)c[7],
+                             (int)ctx[18], c[8], c[9], c[10], c[11], c[12], dctx[1], P,
+                             (const long long *)c[13], idx, so, X, ring_of);
+}
+"""
+
+
+def _report_layout(rep):
+    """(offsets (n_out,), sizes (n_out,)) of the outputs of ``rep`` in one buffer."""
+    sizes = [rep.sparsity_out(k).nnz() for k in range(rep.n_out())]
+    offs = list(np.cumsum([0] + sizes[:-1]))
+    return [int(o) for o in offs], sizes
+
+
+def _newton_source(model, rep) -> str:
+    """The C code appended to ``model``'s CasADi functions (``rep``: its
+    :func:`_report_c`): :data:`_NEWTON_C`, :data:`_ASSIGN_C` and :data:`_STATE_C` with
+    the model's sizes filled in."""
     f = model.residual_jac
+    offs, _sizes = _report_layout(rep)
+    names = model.report_names
     subs = {"NZ": model.nz, "NQ": model.n, "SZARG": max(f.sz_arg(), 2),
-            "SZRES": max(f.sz_res(), 2), "SZIW": f.sz_iw(), "SZW": f.sz_w()}
-    src = _NEWTON_C
+            "SZRES": max(f.sz_res(), 2), "SZIW": f.sz_iw(), "SZW": f.sz_w(),
+            "RSZARG": max(rep.sz_arg(), 2), "RSZRES": max(rep.sz_res(), rep.n_out()),
+            "RSZIW": rep.sz_iw(), "RSZW": rep.sz_w(), "NOUT": rep.n_out(),
+            "PMOFF": offs[names.index("pm")], "PHIOFF": offs[names.index("phi")]}
+    src = _NEWTON_C + _ASSIGN_C + _STATE_C
     for k, v in subs.items():
         src = src.replace(f"@{k}@", str(int(v)))
-    return src
+    return src.replace("@REPOFF@", ", ".join(str(o) for o in offs))
 
 
 def _jit_source(funcs, tag: str, extra: str = ""):
@@ -803,7 +895,15 @@ def _externals(funcs, so):
         fn.argtypes = [vp, vp, ctypes.c_double, ctypes.c_int, vp, vp, vp]
         fn.restype = ctypes.c_int
         lib.jsnake_newton_work.restype = ctypes.c_int
-        out["__newton__"] = (lib, fn, int(lib.jsnake_newton_work()))
+        lib.jsnake_state_work.restype = ctypes.c_int
+        sr = lib.jsnake_solve_report
+        sr.argtypes = [vp, vp, ctypes.c_double, ctypes.c_int, vp, vp, vp, vp, ctypes.c_int,
+                       ctypes.c_int, vp, vp]
+        sr.restype = ctypes.c_int
+        ra = lib.jsnake_report_assign
+        ra.argtypes = [vp] * 6 + [ctypes.c_int, ctypes.c_double] + [vp] * 4
+        ra.restype = ctypes.c_int
+        out["__newton__"] = (lib, fn, int(lib.jsnake_state_work()), sr, ra)
     except (OSError, AttributeError):
         out["__newton__"] = None
     return out
@@ -811,9 +911,13 @@ def _externals(funcs, so):
 
 class _Bound:
     """Zero-copy numeric calls (``Function.buffer``) of one pair of residual+Jacobian and
-    report functions: ``resjac(z, p) -> (r (nz,), J (nz, nz))``, ``report(z, p) -> dict``."""
+    report functions: ``resjac(z, p) -> (r (nz,), J (nz, nz))``, ``report(z, p) -> dict``.
 
-    def __init__(self, model, rj, rep):
+    ``c_order``: ``rep`` is :func:`_report_c` (transposed outputs, so each column-major
+    output is its matrix in C order): the report is then one copy of one buffer, the
+    dict's arrays C-contiguous views of it (else one copy per output)."""
+
+    def __init__(self, model, rj, rep, c_order=False):
         self.nz = model.nz
         self._z = np.zeros(model.nz)
         self._p = np.zeros(model.layout.size)
@@ -829,11 +933,17 @@ class _Bound:
         b2, e2 = rep.buffer()
         b2.set_arg(0, memoryview(self._z))
         b2.set_arg(1, memoryview(self._p))
+        self.c_order = bool(c_order)
+        sizes = [rep.sparsity_out(k).nnz() for k in range(rep.n_out())]
+        self._rbuf = np.zeros(sum(sizes))
+        i = 0
         for k in range(rep.n_out()):
             sp = rep.sparsity_out(k)
-            arr = np.zeros(sp.nnz())
-            self._rep_out.append((model.report_names[k], arr, sp.size1(), sp.size2()))
-            b2.set_res(k, memoryview(arr))
+            n1, n2 = (sp.size2(), sp.size1()) if c_order else (sp.size1(), sp.size2())
+            seg = self._rbuf[i:i + sizes[k]]
+            self._rep_out.append((model.report_names[k], seg, i, i + sizes[k], n1, n2))
+            b2.set_res(k, memoryview(seg))
+            i += sizes[k]
         self._rep = (b2, e2, rep)
 
     def resjac(self, z, p):
@@ -846,8 +956,21 @@ class _Bound:
         self._z[:] = z
         self._p[:] = p
         self._rep[1]()
-        return {name: arr.reshape(n1, n2, order="F").copy()
-                for name, arr, n1, n2 in self._rep_out}
+        if self.c_order:
+            buf = self._rbuf.copy()
+            return {name: buf[a:b].reshape(n1, n2) for name, _seg, a, b, n1, n2
+                    in self._rep_out}
+        return {name: seg.reshape(n1, n2, order="F").copy()
+                for name, seg, _a, _b, n1, n2 in self._rep_out}
+
+
+def _report_c(model):
+    """``report_c(z, p)``: the model's report with every output transposed (the same
+    graph), so its column-major buffers hold the report's matrices in C order."""
+    z, p = model.z_sym, model.p_sym
+    outs = model.report(z, p)
+    outs = outs if isinstance(outs, (list, tuple)) else [outs]
+    return ca.Function("report_c", [z, p], [ca.densify(v).T for v in outs])
 
 
 class _NumericFns:
@@ -878,8 +1001,9 @@ class _NumericFns:
         self._vm = _Bound(model, model.residual_jac, model.report)
         self.resjac_vm = self._vm.resjac
         self.report_vm = self._vm.report
-        funcs = [model.residual_jac, model.report]
-        js = _jit_source(funcs, tag, _newton_source(model))
+        rep_c = _report_c(model)
+        funcs = [model.residual_jac, rep_c]
+        js = _jit_source(funcs, tag, _newton_source(model, rep_c))
         comp = None
         if js is not None:
             src, so = js
@@ -912,20 +1036,22 @@ class _NumericFns:
     def _bind(self, comp):
         model = self.model
         self.compiled = comp is not None
-        self._fast = (_Bound(model, comp["residual_jac"], comp["report"]) if comp
-                      else self._vm)
+        self._fast = (_Bound(model, comp["residual_jac"], comp["report_c"], c_order=True)
+                      if comp else self._vm)
         self._newton = None
         drv = comp.get("__newton__") if comp else None
         if drv is not None:
-            lib, fn, nwork = drv
+            lib, fn, nwork, sr, ra = drv
             self._nz0 = np.zeros(self.nz)
             self._np = np.zeros(model.layout.size)
             self._zo = np.zeros(self.nz)
-            self._info = np.zeros(4)
+            self._info = np.zeros(5)
             self._wk = np.zeros(nwork)
+            self._sbuf = np.zeros(len(self._fast._rbuf))
             self._ptr = tuple(a.ctypes.data for a in (self._nz0, self._np, self._zo,
                                                       self._info, self._wk))
-            self._newton = (lib, fn)
+            self._sptr = self._sbuf.ctypes.data
+            self._newton = (lib, fn, sr, ra)
 
     def newton(self, z0, p, tol, max_iter):
         """:meth:`ChainModel.solve` in the compiled driver: ``(z, max |residual|)``, or
@@ -944,6 +1070,48 @@ class _NumericFns:
         self.last_info = {"residual": float(i[0]), "evaluations": int(i[1]),
                           "phase": "newton" if i[2] == 1 else "lm", "shifts": int(i[3])}
         return self._zo.copy(), float(i[0])
+
+    def _ev(self):
+        """The report dict of the state buffer (C-order views of one copy)."""
+        buf = self._sbuf.copy()
+        return {name: buf[a:b].reshape(n1, n2) for name, _seg, a, b, n1, n2
+                in self._fast._rep_out}
+
+    def solve_report(self, z0, p, tol, max_iter, mj, S, tl, last_x):
+        """``solve`` + ``report`` at the solution + the largest displacement (m) of the
+        mj S body samples (offsets ``tl`` (S,) m along each segment, a C-contiguous
+        float array) from ``last_x`` (mj S, 2) m, in one compiled call:
+        ``(z, max |residual|, report dict, displacement)``, or None (no driver yet, or a
+        singular matrix: the caller takes the plain path)."""
+        if self._pending is not None:
+            self._swap()
+        if self._newton is None:
+            return None
+        self._nz0[:] = z0
+        self._np[:] = p
+        a, b, c, d, e = self._ptr
+        if self._newton[2](a, b, tol, max_iter, c, d, e, self._sptr, mj, S, tl.ctypes.data,
+                           last_x.ctypes.data) != 0:
+            return None
+        i = self._info
+        self.last_info = {"residual": float(i[0]), "evaluations": int(i[1]),
+                          "phase": "newton" if i[2] == 1 else "lm", "shifts": int(i[3])}
+        return self._zo.copy(), float(i[0]), self._ev(), float(i[4])
+
+    def report_assign(self, z, P, ctx, dctx, mj, frac, outs):
+        """The report at (z, P) and the compiled sample assignment into ``P`` (in
+        place; ``ctx``/``dctx`` as ``jsnake_report_assign`` takes them, ``outs`` the
+        addresses of its idx, s, X, ring_of buffers): ``(report dict, return code)``
+        (code != 0: P's assignment slices are untouched, the caller runs numpy), or None
+        without a driver."""
+        if self._pending is not None:
+            self._swap()
+        if self._newton is None:
+            return None
+        self._nz0[:] = z
+        rc = self._newton[3](self._nz0.ctypes.data, P.ctypes.data, self._sptr,
+                             self._ptr[4], ctx, dctx, mj, frac, *outs)
+        return self._ev(), rc
 
     def resjac(self, z, p):
         if self._pending is not None:

@@ -262,18 +262,25 @@ class FtlSimulator:
         parameters), to save an evaluation.  Returns (idx (N S,) tube sample of every body
         sample (0 where not deployed), s (N S,) m their route arc length).
 
-        Runs in one compiled call (``chain.assign_state_kernel``) unless ``reference`` or
-        a sample needs the global search; :meth:`_assign_py` is the numpy reference."""
+        Fast path (not ``reference``): the report and the assignment in one compiled call
+        (or the assignment alone when ``ev`` is given); :meth:`_assign_py` is the numpy
+        reference, also used when a sample needs the global search."""
+        fast = not self.reference and mj
         if ev is None:
+            if fast:
+                out = self._report_assign(P, z, mj)
+                if out is not None:
+                    return out
             ev = self.model.evaluate(z, P, reference=self.reference)
-        if not self.reference and mj:
+        if fast:
             out = self._assign_fast(P, mj, ev)
             if out is not None:
                 return out
         return self._assign_py(P, mj, ev)
 
-    def _assign_fast(self, P, mj, ev):
-        """:meth:`_assign` in the compiled kernel; None to fall back to numpy."""
+    def _fast_ctx(self):
+        """Arrays and addresses the compiled assignment needs (built once per simulator),
+        or None if there is no compiled kernel."""
         kc = getattr(self, "_akern", None)
         if kc is None:
             from .chain import assign_state_kernel
@@ -293,31 +300,75 @@ class FtlSimulator:
                     "samp_R", "samp_w")], np.int64)
                 bufs = (np.zeros(self.N * S, np.int64), np.zeros(self.N * S),
                         np.zeros((self.N * S, 2)), np.zeros(self.N, np.int64))
-                keep = (ra, T, off, bufs)
                 eptrs = _KERN_BY_ENV[env][2]
-                kc = (fn, keep, int(math.ceil(0.008 / env._ds)), len(env.s), eptrs,
-                      T.ctypes.data, ra[5].ctypes.data,
+                k = int(math.ceil(0.008 / env._ds))
+                ints = (self.N, S, k, len(env.s), len(self.rings))
+                ctx = np.array([T.ctypes.data, ra[5].ctypes.data, *eptrs,
+                                *(a.ctypes.data for a in ra[:5]), off.ctypes.data, *ints],
+                               np.int64)
+                dctx = np.array([self.L, self.tube_extra])
+                keep = (ra, T, off, bufs, _KERN_BY_ENV[env])
+                kc = (fn, keep, k, len(env.s), eptrs, T.ctypes.data, ra[5].ctypes.data,
                       tuple(a.ctypes.data for a in ra[:5]), off.ctypes.data,
-                      tuple(b.ctypes.data for b in bufs), bufs)
+                      tuple(b.ctypes.data for b in bufs), bufs, ctx, dctx)
             self._akern = kc
-        if kc[0] is None:
+        return None if kc[0] is None else kc
+
+    def _take_assignment(self, mj, bufs):
+        idx, s, X, rk = (b.copy() for b in bufs)
+        self._ring_of = rk
+        self._last_s = s
+        self._last_X = X[: mj * len(SAMPLE_T)]
+        return idx, s
+
+    def _report_assign(self, P, z, mj):
+        """:meth:`_assign` without a report: report and assignment in one compiled call
+        of the model library; None if that is not available."""
+        kc = self._fast_ctx()
+        if kc is None or not P.flags.c_contiguous or P.dtype != np.float64:
             return None
-        fn, _keep, k, M, eptrs, Tp, tlp, rptr, offp, bptr, bufs = kc
+        bptr, bufs, ctx, dctx = kc[9], kc[10], kc[11], kc[12]
+        dctx[1] = self.tube_extra
+        out = self.model._numeric().report_assign(z, P, ctx.ctypes.data, dctx.ctypes.data,
+                                                  mj, self.ell - mj, bptr)
+        if out is None:
+            return None
+        ev, rc = out
+        if rc != 0:
+            return self._assign_py(P, mj, ev)
+        return self._take_assignment(mj, bufs)
+
+    def _assign_fast(self, P, mj, ev):
+        """:meth:`_assign` for a given report in the compiled kernel; None to fall back
+        to numpy."""
+        kc = self._fast_ctx()
+        if kc is None or not P.flags.c_contiguous or P.dtype != np.float64:
+            return None
+        fn, _keep, k, M, eptrs, Tp, tlp, rptr, offp, bptr, bufs = kc[:11]
         pm = np.ascontiguousarray(ev["pm"])
         phi = np.ascontiguousarray(ev["phi"])
-        if not P.flags.c_contiguous or P.dtype != np.float64:
-            return None
         nr = len(self.rings)
         rc = fn(mj, self.N, len(SAMPLE_T), Tp, tlp, self.ell - mj, self.L,
                 pm.ctypes.data, phi.ctypes.data, k, M, *eptrs, nr, *rptr, self.tube_extra,
                 P.ctypes.data, offp, *bptr)
         if rc != 0:
             return None
-        idx, s, X, rk = (b.copy() for b in bufs)
-        self._ring_of = rk
-        self._last_s = s
-        self._last_X = X[: mj * len(SAMPLE_T)]
-        return idx, s
+        return self._take_assignment(mj, bufs)
+
+    def _solve(self, z, P, mj):
+        """Equilibrium from ``z`` with parameters ``P``: ``(z, max |residual|, report at
+        (z, P), largest displacement (m) of a body sample since the assignment)``; one
+        compiled call on the fast path."""
+        if not self.reference:
+            tl = self._ring_arrays()[5]
+            out = self.model._numeric().solve_report(z, P, 1e-9, 80, mj, len(SAMPLE_T), tl,
+                                                     self._last_X)
+            if out is not None:
+                return out
+        z, res = self.model.solve(z, P, reference=self.reference)
+        ev = self.model.evaluate(z, P, reference=self.reference)
+        Xn = self._samples(ev, mj)[0]
+        return z, res, ev, float(np.max(np.abs(Xn - self._last_X)))
 
     def _assign_py(self, P, mj, ev):
         """The numpy reference of :meth:`_assign`."""
@@ -397,20 +448,14 @@ class FtlSimulator:
         if self.wall_friction:
             P[self.sl["samp_F"]] = self._wall_friction_loads(P, mj)
         for it in range(3):
-            z, res = self.model.solve(z, P, reference=self.reference)
+            z, res, ev, moved = self._solve(z, P, mj)
             if self.wall_friction and it == 0:
                 # one fixed-point update of the lagged friction with the new contacts
-                ev = self.model.evaluate(z, P, reference=self.reference)
-                S = len(SAMPLE_T)
-                for i in range(mj):
-                    self.fn_by_body[mj - 1 - i] = ev["samp_f"].ravel()[i * S:(i + 1) * S]
-                    self.phi_by_body[mj - 1 - i] = float(ev["phi"][i, 0])
+                self._keep_contacts(ev, mj, copy=False)
                 P[self.sl["samp_F"]] = self._wall_friction_loads(P, mj)
-                z, res = self.model.solve(z, P, reference=self.reference)
+                z, res, ev, moved = self._solve(z, P, mj)
             # keep the assignment if no sample moved by more than 1 mm in the solve
-            ev = self.model.evaluate(z, P, reference=self.reference)
-            Xn = self._samples(ev, mj)[0]
-            if np.max(np.abs(Xn - self._last_X)) < 1e-3:
+            if moved < 1e-3:
                 self._ev_cache = (z, ev)
                 break
             P2 = P.copy()
@@ -439,18 +484,12 @@ class FtlSimulator:
         else:
             ev = self.model.evaluate(z, P, reference=self.reference)
         if self.mode == "tdcr" or self.params.mu_wall > 0:
-            S0 = len(SAMPLE_T)
-            sf = ev["samp_f"].ravel()
-            for i in range(mj):
-                self.fn_by_body[mj - 1 - i] = sf[i * S0:(i + 1) * S0].copy()
-                self.phi_by_body[mj - 1 - i] = float(ev["phi"][i, 0])
+            self._keep_contacts(ev, mj, copy=True)
         nr = len(self.rings)
         N = self.spec.segment_count
         ring_force = np.zeros((nr, N))
         passing = np.zeros((nr, N), bool)
-        e = self.env.entry
-        stub_pole = np.array([e[0], e[1]]) + P[self.sl["s_first"]][0] * np.array(
-            [math.cos(e[2]), math.sin(e[2])])
+        stub_pole = self._stub_pole(P)
         if mj:
             pts = np.vstack([stub_pole[None, :], ev["pp"][:mj]])
             S = len(SAMPLE_T)
@@ -483,6 +522,26 @@ class FtlSimulator:
             kind, self.cycle_index, self.ell, tip_s, phase, float(duration),
             np.asarray(z[:mj], float).copy(), pts, ring_force, passing, wall, peak,
             float(np.max(z[self.N:])) if mj else 0.0, float(res), rects))
+
+    def _keep_contacts(self, ev, mj, copy):
+        """Remember the sample contact forces (N) and headings (rad) of the deployed body
+        segments of report ``ev`` (body segment id b = mj - 1 - i) for the lagged wall
+        friction; ``copy``: own arrays (else views of ``ev``)."""
+        S = len(SAMPLE_T)
+        sf = ev["samp_f"].ravel()[: mj * S].reshape(mj, S)
+        if copy:
+            sf = sf.copy()
+        phi = ev["phi"][:mj, 0].tolist()
+        fn, ph = self.fn_by_body, self.phi_by_body
+        for i in range(mj):
+            fn[mj - 1 - i] = sf[i]
+            ph[mj - 1 - i] = phi[i]
+
+    def _stub_pole(self, P):
+        """Distal pole (2,) m of the entry stub for parameters ``P``."""
+        e = self.env.entry
+        return np.array([e[0], e[1]]) + P[self.sl["s_first"]][0] * np.array(
+            [math.cos(e[2]), math.sin(e[2])])
 
     def _rects(self, ev, mj, stub_pole, P):
         e = self.env.entry

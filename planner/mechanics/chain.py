@@ -997,7 +997,7 @@ class _NumericFns:
         self._pending = None
         self.compiled = False
         self._thread = None
-        self.last_info = {}     # diagnostics of the last compiled solve (tests)
+        self._last_raw = None   # info of the last compiled solve (see last_info)
         self._vm = _Bound(model, model.residual_jac, model.report)
         self.resjac_vm = self._vm.resjac
         self.report_vm = self._vm.report
@@ -1067,9 +1067,18 @@ class _NumericFns:
         if self._newton[1](a, b, tol, max_iter, c, d, e) != 0:
             return None
         i = self._info
-        self.last_info = {"residual": float(i[0]), "evaluations": int(i[1]),
-                          "phase": "newton" if i[2] == 1 else "lm", "shifts": int(i[3])}
+        self._last_raw = i.copy()
         return self._zo.copy(), float(i[0])
+
+    @property
+    def last_info(self) -> dict:
+        """Diagnostics of the last compiled solve: residual, evaluations, phase ("newton"
+        or "lm"), shifts (uphill-step shifts); {} before the first one."""
+        i = self._last_raw
+        if i is None:
+            return {}
+        return {"residual": float(i[0]), "evaluations": int(i[1]),
+                "phase": "newton" if i[2] == 1 else "lm", "shifts": int(i[3])}
 
     def _ev(self):
         """The report dict of the state buffer (C-order views of one copy)."""
@@ -1094,8 +1103,7 @@ class _NumericFns:
                            last_x.ctypes.data) != 0:
             return None
         i = self._info
-        self.last_info = {"residual": float(i[0]), "evaluations": int(i[1]),
-                          "phase": "newton" if i[2] == 1 else "lm", "shifts": int(i[3])}
+        self._last_raw = i.copy()
         return self._zo.copy(), float(i[0]), self._ev(), float(i[4])
 
     def report_assign(self, z, P, ctx, dctx, mj, frac, outs):

@@ -116,8 +116,12 @@ def fjm_friction_mean(spec, params, bend):
     passages grow 3.6x more than the inner ones) makes the extension order matter far
     more than Table II shows ("the forwarding order of FJMs has only a minor impact",
     Sec. V-B)."""
-    azs = spec.fjm_azimuths
-    return sum(fjm_friction(spec, params, bend, az) for az in azs) / len(azs)
+    azs = np.asarray(spec.fjm_azimuths, float)
+    # one broadcast call (rows: channels), summed row by row as sum() over the channels
+    # did (bit-identical; speed, issue 4): (n_fjm, ...) -> (...)
+    fr = fjm_friction(spec, params, np.asarray(bend, float)[None, ...],
+                      azs.reshape((-1,) + (1,) * np.ndim(bend)))
+    return fr.sum(0) / len(azs)
 
 
 class FtlSimulator:
@@ -206,22 +210,21 @@ class FtlSimulator:
 
     def _params(self, q_guess):
         sl, P = self.sl, self.base_p.copy()
-        n = self.N
         mj, frac, u = self._joint_world()
-        K = np.ones(n)
-        Q = np.zeros(n)
         Kf, KQ = self._fjm_terms(u)
+        K, Q = P[sl["K"]], P[sl["Q"]]            # views: filled in place
         K[:mj] = self.params.k_body + Kf
+        K[mj:] = 1.0
         Q[:mj] = KQ / K[:mj]
-        P[sl["K"]], P[sl["Q"]] = K, Q
-        on = np.zeros(n)
+        Q[mj:] = 0.0
+        on = P[sl["seg_on"]]
         on[:mj] = 1.0
-        P[sl["seg_on"]] = on
+        on[mj:] = 0.0
         P[sl["s_first"]] = frac * self.L
         # tendon (anchored in the tip segment: one tension through every deployed joint)
-        tc = np.zeros(n)
+        tc = P[sl["tc"]]
         tc[:mj] = self.params.tendon_coupling
-        P[sl["tc"]] = tc
+        tc[mj:] = 0.0
         P[sl["steer"]] = self.tendon_held if mj else 0.0
         P[sl["pull"]] = self.tendon_pull
         P[sl["kt"]] = self.params.k_tendon
@@ -429,10 +432,12 @@ class FtlSimulator:
         return idx, s
 
     def _warm(self, mj):
+        """Warm start (nz,): the last angles of the deployed body joints (chain order) and
+        the last tensions."""
         z = np.zeros(self.model.nz)
-        for i in range(mj):
-            b = mj - 1 - i
-            z[i] = self.z_by_body.get(b, 0.0)
+        if mj:
+            get = self.z_by_body.get
+            z[:mj] = [get(b, 0.0) for b in range(mj - 1, -1, -1)]
         z[self.N:] = self.T
         return z
 
@@ -472,41 +477,45 @@ class FtlSimulator:
         self.max_residual = max(self.max_residual, res)
         if res > 1e-6:
             self.unconverged += 1
-        for i in range(mj):
-            self.z_by_body[mj - 1 - i] = float(z[i])
+        zb = self.z_by_body
+        for i, qi in enumerate(z[:mj].tolist()):
+            zb[mj - 1 - i] = qi
         self.T = np.array(z[self.N:], float)
         self._record(kind, duration, P, z, mj, res)
 
     def _record(self, kind, duration, P, z, mj, res):
+        """Append the :class:`StateRecord` of the solved state (z, P) (see its fields)."""
         cache, self._ev_cache = self._ev_cache, None
         if cache is not None and cache[0] is z:
             ev = cache[1]
         else:
             ev = self.model.evaluate(z, P, reference=self.reference)
         if self.mode == "tdcr" or self.params.mu_wall > 0:
-            self._keep_contacts(ev, mj, copy=True)
+            # ev's arrays are its own (reports are fresh copies): views are safe to keep
+            self._keep_contacts(ev, mj, copy=False)
         nr = len(self.rings)
         N = self.spec.segment_count
         ring_force = np.zeros((nr, N))
         passing = np.zeros((nr, N), bool)
         stub_pole = self._stub_pole(P)
         if mj:
-            pts = np.vstack([stub_pole[None, :], ev["pp"][:mj]])
+            pts = np.empty((mj + 1, 2))
+            pts[0] = stub_pole
+            pts[1:] = ev["pp"][:mj]
             S = len(SAMPLE_T)
-            samp_f = ev["samp_f"].ravel()[: mj * S]
             # route arc length of the samples from the assignment the solve used (the body
             # moves laterally by < 1 mm in a solve)
             s_samp = self._last_s[: mj * S].reshape(mj, S)
-            rf = ev["ring_f"].ravel()[:mj]
+            samp = np.concatenate([ev["samp_f"].ravel()[: mj * S], ev["ring_f"].ravel()[:mj]])
+            rf = samp[mj * S:]
             if nr:
                 # body segment b = mj - 1 - i (head = 0): reverse the chain order
                 rs, rh = self._ring_arrays()[:2]
-                mine = self._ring_of[None, :mj] == np.arange(nr)[:, None]
-                ring_force[:, :mj] = np.where(mine, rf[None, :], 0.0)[:, ::-1]
-                passing[:, :mj] = ((s_samp[None, :, 0] - rh[:, None] <= rs[:, None])
-                                   & (rs[:, None] <= s_samp[None, :, -1] + rh[:, None])
-                                   )[:, ::-1]
-            samp = np.concatenate([samp_f, rf])
+                rsc, rhc = rs[:, None], rh[:, None]
+                mine = self._ring_of[mj - 1::-1] == np.arange(nr)[:, None]
+                ring_force[:, :mj] = np.where(mine, rf[::-1], 0.0)
+                passing[:, :mj] = ((s_samp[::-1, 0] - rhc <= rsc)
+                                   & (rsc <= s_samp[::-1, -1] + rhc))
             wall = float(samp.sum())
             peak = float(samp.max(initial=0.0))
             tip_s = float(s_samp[-1, -1])
@@ -520,8 +529,8 @@ class FtlSimulator:
             rects = self._rects(ev, mj, stub_pole, P)
         self.records.append(StateRecord(
             kind, self.cycle_index, self.ell, tip_s, phase, float(duration),
-            np.asarray(z[:mj], float).copy(), pts, ring_force, passing, wall, peak,
-            float(np.max(z[self.N:])) if mj else 0.0, float(res), rects))
+            z[:mj].astype(float), pts, ring_force, passing, wall, peak,
+            float(z[self.N:].max()) if mj else 0.0, float(res), rects))
 
     def _keep_contacts(self, ev, mj, copy):
         """Remember the sample contact forces (N) and headings (rad) of the deployed body
@@ -539,9 +548,12 @@ class FtlSimulator:
 
     def _stub_pole(self, P):
         """Distal pole (2,) m of the entry stub for parameters ``P``."""
-        e = self.env.entry
-        return np.array([e[0], e[1]]) + P[self.sl["s_first"]][0] * np.array(
-            [math.cos(e[2]), math.sin(e[2])])
+        st = getattr(self, "_stub", None)
+        if st is None:
+            e = self.env.entry
+            st = self._stub = (np.array([e[0], e[1]]), np.array(
+                [math.cos(e[2]), math.sin(e[2])]), self.sl["s_first"].start)
+        return st[0] + P[st[2]] * st[1]
 
     def _rects(self, ev, mj, stub_pole, P):
         e = self.env.entry

@@ -134,6 +134,27 @@ def rasterise(rects: np.ndarray, origin, shape, res: float, width: float) -> np.
     return grid
 
 
+def _rasterise_all(rects, origin, shape, res: float, width: float) -> np.ndarray:
+    """:func:`rasterise` of the (k, 4) rectangles ``rects`` in one compiled call when a C
+    compiler is available (planner.mechanics.chain.rasterise_kernel: the same arithmetic
+    cell by cell, so the same grid; speed, issue 4), else :func:`rasterise`."""
+    try:
+        from .mechanics.chain import rasterise_kernel
+        fn = rasterise_kernel()
+    except ImportError:
+        fn = None
+    if fn is None:
+        return rasterise(rects, origin, shape, res, width)
+    ny, nx = shape
+    grid = np.zeros(shape, np.uint8)
+    xs = origin[0] + (np.arange(nx) + 0.5) * res
+    ys = origin[1] + (np.arange(ny) + 0.5) * res
+    r = np.ascontiguousarray(rects, float).reshape(-1, 4)
+    fn(len(r), r.ctypes.data, float(origin[0]), float(origin[1]), ny, nx, float(res),
+       float(width), xs.ctypes.data, ys.ctypes.data, grid.ctypes.data)
+    return grid.view(bool)
+
+
 def lambda_ftl(rect_sequence, width: float, res: float = 2.5e-4) -> float:
     """Posture error lambda_FTL (Sec. V-A, eq. 3): area swept by the body over the
     sequence of states but not occupied now ("white"), over the current body area
@@ -148,10 +169,8 @@ def lambda_ftl(rect_sequence, width: float, res: float = 2.5e-4) -> float:
     lo = ends.min(0) - width
     hi = ends.max(0) + width
     shape = (int(math.ceil((hi[1] - lo[1]) / res)), int(math.ceil((hi[0] - lo[0]) / res)))
-    swept = np.zeros(shape, bool)
-    for r in seq:
-        swept |= rasterise(r, lo, shape, res, width)
-    grey = rasterise(seq[-1], lo, shape, res, width)
+    swept = _rasterise_all(allr, lo, shape, res, width)
+    grey = _rasterise_all(seq[-1], lo, shape, res, width)
     white = swept & ~grey
     return float(white.sum() / max(grey.sum(), 1))
 

@@ -219,3 +219,22 @@ def test_assign_state_kernel_equals_numpy(ell):
     np.testing.assert_array_equal(got[0], sim._ring_of)
     np.testing.assert_allclose(got[2], sim._last_X, rtol=0, atol=1e-15)
     assert (Pr[sim.sl["ring_w"]] > 0).any()      # a ring is being passed
+
+
+def test_rasterise_kernel_gives_the_numpy_grid():
+    """lambda_FTL's compiled rasterisation sets the same cells as metrics.rasterise."""
+    from planner import metrics
+    from planner.mechanics.chain import rasterise_kernel
+    assert rasterise_kernel() is not None
+    rng = np.random.default_rng(1)
+    lo, res = np.array([-0.05, -0.06]), 2.5e-4
+    shape = (int(0.15 / res), int(0.14 / res))
+    for _ in range(20):
+        k = int(rng.integers(1, 30))
+        rects = np.column_stack([rng.uniform(-0.02, 0.05, k), rng.uniform(-0.03, 0.04, k),
+                                 rng.uniform(-4, 4, k), rng.uniform(0, 0.02, k)])
+        ref = np.zeros(shape, bool)
+        for r in rects:
+            ref |= metrics.rasterise(r[None, :], lo, shape, res, 0.015)
+        fast = metrics._rasterise_all(rects, lo, shape, res, 0.015)
+        assert ref.any() and np.array_equal(fast, ref)

@@ -3,7 +3,11 @@
 Times :func:`planner.mechanics.simulate` (every release / advance sub-step / steer /
 jam / slack / extend state of 12 FTL cycles) on the paper channels, FJM-assisted and
 tendon-only, and the CasADi-facing force terms (build, evaluation, gradient).  Target
-(issue 4): a full FJM scenario under 50 ms.  Medians and spreads, never single runs.
+(issue 4): a full FJM scenario under 50 ms.  Medians and spreads, never single runs;
+wall time (perf_counter) and the process's CPU time (process_time, less sensitive to
+the other jobs on a shared machine), and the load average while it ran.  The last
+column is the reference numerics (``JSNAKE_MECH_REFERENCE=1``: the Python Newton loop
+on CasADi's VM, numpy assignment) the fast path is tested against.
 """
 
 from __future__ import annotations
@@ -30,6 +34,17 @@ def _find(name: str) -> Path:
     raise FileNotFoundError(name)
 
 
+def _timed(fn, reps):
+    """(wall times, CPU times) in s of ``reps`` calls of ``fn``."""
+    wall, cpu = [], []
+    for _ in range(reps):
+        t0, c0 = time.perf_counter(), time.process_time()
+        fn()
+        wall.append(time.perf_counter() - t0)
+        cpu.append(time.process_time() - c0)
+    return wall, cpu
+
+
 def _stats(ts):
     ts = sorted(ts)
     med = statistics.median(ts)
@@ -39,6 +54,8 @@ def _stats(ts):
 
 
 def run(args, progress) -> str:
+    import os
+
     import casadi as ca
 
     from ..mechanics import casadi_force_terms, load_params, simulate
@@ -48,28 +65,41 @@ def run(args, progress) -> str:
     params = load_params()
     rows = []
     states = {}
-    for fname in ("c_gentle.toml", "s_sharp.toml"):
-        prob = load_problem(_find(fname))
-        sb = np.asarray(prob.reference_bends(), float)
-        b, d = np.abs(sb), np.where(sb >= 0, 0.0, math.pi)
-        for mode in ("fjm", "tdcr"):
-            simulate(prob, b, d, mode=mode, params=params, record_rects=False)  # warm-up
-            wait_compiled_models()   # time the compiled code, not the VM meanwhile
-            ts = []
-            for _ in range(reps):
-                t0 = time.perf_counter()
-                pred = simulate(prob, b, d, mode=mode, params=params, record_rects=False)
-                ts.append(time.perf_counter() - t0)
-            states[(fname, mode)] = len(pred.steps)
-            rows.append((prob.name, mode, len(pred.steps), *_stats(ts)))
-            progress(f"{prob.name} {mode}: median {1e3 * rows[-1][3]:.1f} ms")
-        # with the lambda_FTL rasterisation
-        ts = []
-        for _ in range(max(3, reps // 3)):
-            t0 = time.perf_counter()
-            simulate(prob, b, d, mode="fjm", params=params, record_rects=True)
-            ts.append(time.perf_counter() - t0)
-        rows.append((prob.name, "fjm + lambda_FTL", states[(fname, "fjm")], *_stats(ts)))
+    load0 = os.getloadavg()[0]
+    prev = os.environ.get("JSNAKE_MECH_REFERENCE")
+    try:
+        for fname in ("c_gentle.toml", "s_sharp.toml"):
+            prob = load_problem(_find(fname))
+            sb = np.asarray(prob.reference_bends(), float)
+            b, d = np.abs(sb), np.where(sb >= 0, 0.0, math.pi)
+            for mode in ("fjm", "tdcr"):
+                os.environ["JSNAKE_MECH_REFERENCE"] = "0"
+                simulate(prob, b, d, mode=mode, params=params, record_rects=False)  # warm-up
+                wait_compiled_models()   # time the compiled code, not the VM meanwhile
+
+                def one(mode=mode, prob=prob, b=b, d=d):
+                    return simulate(prob, b, d, mode=mode, params=params, record_rects=False)
+                pred = one()
+                wall, cpu = _timed(one, reps)
+                os.environ["JSNAKE_MECH_REFERENCE"] = "1"
+                _w, ref_cpu = _timed(one, max(3, reps // 5))
+                os.environ["JSNAKE_MECH_REFERENCE"] = "0"
+                states[(fname, mode)] = len(pred.steps)
+                rows.append((prob.name, mode, len(pred.steps), *_stats(wall),
+                             _stats(cpu)[0], _stats(ref_cpu)[0]))
+                progress(f"{prob.name} {mode}: median {1e3 * rows[-1][3]:.1f} ms wall, "
+                         f"{1e3 * rows[-1][8]:.1f} ms CPU")
+            # with the lambda_FTL rasterisation
+            wall, cpu = _timed(lambda prob=prob, b=b, d=d: simulate(
+                prob, b, d, mode="fjm", params=params, record_rects=True), max(3, reps // 3))
+            rows.append((prob.name, "fjm + lambda_FTL", states[(fname, "fjm")],
+                         *_stats(wall), _stats(cpu)[0], None))
+    finally:
+        if prev is None:
+            os.environ.pop("JSNAKE_MECH_REFERENCE", None)
+        else:
+            os.environ["JSNAKE_MECH_REFERENCE"] = prev
+    load1 = os.getloadavg()[0]
     # CasADi-facing terms
     prob = load_problem(_find("s_sharp.toml"))
     sb = np.asarray(prob.reference_bends(), float)
@@ -89,14 +119,22 @@ def run(args, progress) -> str:
         tg.append(time.perf_counter() - t0)
     lines = ["# Benchmark: mechanics", "",
              f"Generated by `jsnake bench mechanics` on {time.strftime('%Y-%m-%d %H:%M')}; "
-             f"{reps} repetitions per case; parameters `{params.version}`.  Machine: 2 shared "
-             "cores (noisy: compare medians).", "",
+             f"{reps} repetitions per case; parameters `{params.version}`.  Machine: "
+             f"{os.cpu_count()} shared cores, load average {load0:.1f} at the start and "
+             f"{load1:.1f} at the end (noisy: compare medians; CPU time is the process's "
+             "own).", "",
              "Target (issue 4): a full 12-segment scenario, all steps, under 50 ms.", "",
-             "| scenario | mode | states | median ms | IQR ms | min ms | max ms |",
-             "|---|---|---|---|---|---|---|"]
-    for name, mode, n, med, q1, q3, lo, hi in rows:
+             "| scenario | mode | states | median ms | IQR ms | min ms | max ms | median CPU ms "
+             "| reference CPU ms |",
+             "|---|---|---|---|---|---|---|---|---|"]
+    for name, mode, n, med, q1, q3, lo, hi, cmed, rmed in rows:
+        ref = "-" if rmed is None else f"{1e3 * rmed:.1f}"
         lines.append(f"| {name} | {mode} | {n} | {1e3 * med:.1f} | {1e3 * q1:.1f}-"
-                     f"{1e3 * q3:.1f} | {1e3 * lo:.1f} | {1e3 * hi:.1f} |")
+                     f"{1e3 * q3:.1f} | {1e3 * lo:.1f} | {1e3 * hi:.1f} | {1e3 * cmed:.1f} "
+                     f"| {ref} |")
+    lines += ["", "Reference CPU: the same scenario on the reference numerics (Python Newton "
+              "loop on CasADi's VM, numpy assignment; same predictions, "
+              "tests/test_mechanics_numerics.py)."]
     me, _, _, _, _ = _stats(te)
     mg, _, _, _, _ = _stats(tg)
     lines += ["", "CasADi force terms (S-Sharp, 12 stages, FJM): build "
@@ -104,10 +142,16 @@ def run(args, progress) -> str:
               f"{1e3 * mg:.1f} ms.", ""]
     fjm = [r for r in rows if r[1] == "fjm"]
     verdict = all(r[3] < 0.05 for r in fjm)
+    cpu_ok = all(r[8] < 0.05 for r in fjm)
     lines.append(f"Verdict: {'meets' if verdict else 'misses'} the 50 ms target "
-                 f"(FJM medians {', '.join(f'{1e3 * r[3]:.0f} ms' for r in fjm)}).")
+                 f"(FJM medians {', '.join(f'{1e3 * r[3]:.0f} ms' for r in fjm)} wall, "
+                 f"{', '.join(f'{1e3 * r[8]:.0f} ms' for r in fjm)} CPU"
+                 + ("" if verdict or not cpu_ok else
+                    "; the CPU time meets it: the wall time includes waiting for the "
+                    "shared cores") + ").")
     _summary[:] = [f"- FJM full scenario median: "
-                   f"{', '.join(f'{r[0]} {1e3 * r[3]:.0f} ms' for r in fjm)} "
+                   f"{', '.join(f'{r[0]} {1e3 * r[3]:.0f} ms' for r in fjm)} wall, "
+                   f"{', '.join(f'{1e3 * r[8]:.0f} ms' for r in fjm)} CPU "
                    f"(target < 50 ms: {'met' if verdict else 'missed'})"]
     return "\n".join(lines) + "\n"
 

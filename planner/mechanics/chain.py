@@ -687,6 +687,46 @@ int jsnake_assign_state(int mj, int N, int S, const double *T, const double *tl,
   }
   return 0;
 }
+
+/* metrics.rasterise for many rectangles at once (same arithmetic, see it): OR each
+   rectangle (x, y, heading, length) of full width ``width`` into grid (ny, nx) of cell
+   centres xs (nx,), ys (ny,), lower-left corner (ox, oy), cell size res. */
+void jsnake_rasterise(int k, const double *rects, double ox, double oy, int ny, int nx,
+                      double res, double width, const double *xs, const double *ys,
+                      unsigned char *grid) {
+  double hw = 0.5 * width;
+  for (int r = 0; r < k; ++r) {
+    double x = rects[4 * r], y = rects[4 * r + 1], h = rects[4 * r + 2];
+    double ln = rects[4 * r + 3];
+    double c = cos(h), s = sin(h);
+    double ex[4] = {x + (-hw), (x + ln * c) + (-hw), x + hw, (x + ln * c) + hw};
+    double ey[4] = {y + (-hw), (y + ln * s) + (-hw), y + hw, (y + ln * s) + hw};
+    double exmin = ex[0], exmax = ex[0], eymin = ey[0], eymax = ey[0];
+    for (int q = 1; q < 4; ++q) {
+      if (ex[q] < exmin) exmin = ex[q];
+      if (ex[q] > exmax) exmax = ex[q];
+      if (ey[q] < eymin) eymin = ey[q];
+      if (ey[q] > eymax) eymax = ey[q];
+    }
+    int i0 = (int)((exmin - ox) / res) - 1, i1 = (int)((exmax - ox) / res) + 2;
+    int j0 = (int)((eymin - oy) / res) - 1, j1 = (int)((eymax - oy) / res) + 2;
+    if (i0 < 0) i0 = 0;
+    if (j0 < 0) j0 = 0;
+    if (i1 > nx) i1 = nx;
+    if (j1 > ny) j1 = ny;
+    if (i0 >= i1 || j0 >= j1) continue;
+    for (int j = j0; j < j1; ++j) {
+      double Y = ys[j] - y;
+      unsigned char *row = grid + (long long)j * nx;
+      for (int i = i0; i < i1; ++i) {
+        double X = xs[i] - x;
+        double a = X * c + Y * s;
+        double b = (-X) * s + Y * c;
+        if (a >= 0 && a <= ln && fabs(b) <= hw) row[i] = 1;
+      }
+    }
+  }
+}
 """
 
 _KERNELS: list = []
@@ -709,6 +749,7 @@ def assign_kernel():
         if so.exists() or _build_so(_ASSIGN_C, so):
             try:
                 fn = ctypes.CDLL(str(so)).jsnake_assign
+                fn._jsnake_so = str(so)
                 i, vp = ctypes.c_int, ctypes.c_void_p
                 fn.argtypes = [i, vp, vp, i, i] + [vp] * 10
                 fn.restype = i
@@ -733,6 +774,25 @@ def assign_state_kernel():
     """ctypes handle of ``jsnake_assign_state`` (``FtlSimulator._assign`` in C), or None."""
     assign_kernel()
     return _KERNELS[1]
+
+
+def rasterise_kernel():
+    """ctypes handle of ``jsnake_rasterise`` (:func:`planner.metrics.rasterise` for many
+    rectangles in one call, same arithmetic), or None (no compiler: numpy)."""
+    assign_kernel()
+    if len(_KERNELS) < 3:
+        import ctypes
+        fn = None
+        if _KERNELS[0] is not None:
+            try:
+                fn = ctypes.CDLL(_KERNELS[0]._jsnake_so).jsnake_rasterise
+                i, vp, d = ctypes.c_int, ctypes.c_void_p, ctypes.c_double
+                fn.argtypes = [i, vp, d, d, i, i, d, d, vp, vp, vp]
+                fn.restype = None
+            except (OSError, AttributeError):
+                fn = None
+        _KERNELS.append(fn)
+    return _KERNELS[2]
 
 
 #: C source of one state's compiled steps (FtlSimulator.solve_state's fast path), in the

@@ -238,3 +238,48 @@ def test_rasterise_kernel_gives_the_numpy_grid():
             ref |= metrics.rasterise(r[None, :], lo, shape, res, 0.015)
         fast = metrics._rasterise_all(rects, lo, shape, res, 0.015)
         assert ref.any() and np.array_equal(fast, ref)
+
+
+def test_without_a_compiler_the_fallback_path_gives_the_same_prediction(monkeypatch,
+                                                                        tmp_path):
+    """JSNAKE_NO_JIT=1 (a machine without gcc): no compiled driver or kernels, the fast
+    path's fallbacks run (Python loop on the VM, numpy) and predict the same."""
+    import json
+    import os
+    import subprocess
+    import sys
+    sb = [0.2, -0.15, 0.1, 0.25, -0.05, 0.12, 0.18, -0.2, 0.1, 0.05, 0.22, 0.15]
+    code = (
+        "import json, numpy as np\n"
+        "from planner.mechanics import simulate, reference_env, load_params\n"
+        "from planner.mechanics.chain import assign_kernel\n"
+        "from planner.robot import RobotSpec\n"
+        "spec = RobotSpec(); sb = np.array(" + repr(sb) + ")\n"
+        "p = simulate(None, sb, None, mode='tdcr', env=reference_env(spec, sb), spec=spec,\n"
+        "             params=load_params(), record_rects=False)\n"
+        "print(json.dumps({'kernel': assign_kernel() is not None, 'status': p.status,\n"
+        "  'states': len(p.steps), 'forces': p.forces,\n"
+        "  'mean': p.metrics['mean_wall_force_n'], 'peak': p.metrics['peak_wall_force_n'],\n"
+        "  'q': [float(x) for x in p.steps[-1].q]}))\n")
+    env = dict(os.environ, JSNAKE_NO_JIT="1", JSNAKE_CACHE=str(tmp_path),
+               JSNAKE_MECH_REFERENCE="0")
+    out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True,
+                         text=True, timeout=300, cwd=ROOT, check=True)
+    plain = json.loads(out.stdout.strip().splitlines()[-1])
+    assert plain["kernel"] is False
+    assert list(tmp_path.iterdir()) == []          # nothing was compiled
+    sba = np.array(sb)
+    assert _fast_ready(SPEC, 12)
+    monkeypatch.setenv("JSNAKE_MECH_REFERENCE", "0")
+    fast = simulate(None, sba, None, mode="tdcr", env=reference_env(SPEC, sba), spec=SPEC,
+                    params=load_params(), record_rects=False)
+    assert fast.status == plain["status"] and len(fast.steps) == plain["states"]
+    for ck, phases in fast.forces.items():
+        for ph, v in phases.items():
+            w = plain["forces"][ck][ph]
+            assert (v is None) == (w is None)
+            if v is not None:
+                assert abs(v - w) <= max(1e-5, 1e-6 * abs(v)), (ck, ph, v, w)
+    assert abs(fast.metrics["mean_wall_force_n"] - plain["mean"]) <= 1e-6 * plain["mean"]
+    assert abs(fast.metrics["peak_wall_force_n"] - plain["peak"]) <= 1e-6 * plain["peak"]
+    np.testing.assert_allclose(fast.steps[-1].q, plain["q"], rtol=0, atol=1e-8)

@@ -1146,10 +1146,11 @@ class _NumericFns:
         return {name: buf[a:b].reshape(n1, n2) for name, _seg, a, b, n1, n2
                 in self._fast._rep_out}
 
-    def solve_report(self, z0, p, tol, max_iter, mj, S, tl, last_x):
+    def solve_report(self, z0, p, tol, max_iter, mj, S, tl_ptr, last_x_ptr):
         """``solve`` + ``report`` at the solution + the largest displacement (m) of the
-        mj S body samples (offsets ``tl`` (S,) m along each segment, a C-contiguous
-        float array) from ``last_x`` (mj S, 2) m, in one compiled call:
+        mj S body samples (offsets tl (S,) m along each segment) from last_x (mj S, 2) m,
+        in one compiled call (``tl_ptr``, ``last_x_ptr``: the addresses of C-contiguous
+        float64 arrays):
         ``(z, max |residual|, report dict, displacement)``, or None (no driver yet, or a
         singular matrix: the caller takes the plain path)."""
         if self._pending is not None:
@@ -1159,8 +1160,8 @@ class _NumericFns:
         self._nz0[:] = z0
         self._np[:] = p
         a, b, c, d, e = self._ptr
-        if self._newton[2](a, b, tol, max_iter, c, d, e, self._sptr, mj, S, tl.ctypes.data,
-                           last_x.ctypes.data) != 0:
+        if self._newton[2](a, b, tol, max_iter, c, d, e, self._sptr, mj, S, tl_ptr,
+                           last_x_ptr) != 0:
             return None
         i = self._info
         self._last_raw = i.copy()
@@ -1177,7 +1178,7 @@ class _NumericFns:
         if self._newton is None:
             return None
         self._nz0[:] = z
-        rc = self._newton[3](self._nz0.ctypes.data, P.ctypes.data, self._sptr,
+        rc = self._newton[3](self._ptr[0], P.ctypes.data, self._sptr,
                              self._ptr[4], ctx, dctx, mj, frac, *outs)
         return self._ev(), rc
 

@@ -313,7 +313,8 @@ class FtlSimulator:
                 keep = (ra, T, off, bufs, _KERN_BY_ENV[env])
                 kc = (fn, keep, k, len(env.s), eptrs, T.ctypes.data, ra[5].ctypes.data,
                       tuple(a.ctypes.data for a in ra[:5]), off.ctypes.data,
-                      tuple(b.ctypes.data for b in bufs), bufs, ctx, dctx)
+                      tuple(b.ctypes.data for b in bufs), bufs, ctx, dctx,
+                      ctx.ctypes.data, dctx.ctypes.data)
             self._akern = kc
         return None if kc[0] is None else kc
 
@@ -330,10 +331,10 @@ class FtlSimulator:
         kc = self._fast_ctx()
         if kc is None or not P.flags.c_contiguous or P.dtype != np.float64:
             return None
-        bptr, bufs, ctx, dctx = kc[9], kc[10], kc[11], kc[12]
+        bptr, bufs, dctx = kc[9], kc[10], kc[12]
         dctx[1] = self.tube_extra
-        out = self.model._numeric().report_assign(z, P, ctx.ctypes.data, dctx.ctypes.data,
-                                                  mj, self.ell - mj, bptr)
+        out = self.model._numeric().report_assign(z, P, kc[13], kc[14], mj, self.ell - mj,
+                                                  bptr)
         if out is None:
             return None
         ev, rc = out
@@ -363,9 +364,15 @@ class FtlSimulator:
         (z, P), largest displacement (m) of a body sample since the assignment)``; one
         compiled call on the fast path."""
         if not self.reference:
-            tl = self._ring_arrays()[5]
-            out = self.model._numeric().solve_report(z, P, 1e-9, 80, mj, len(SAMPLE_T), tl,
-                                                     self._last_X)
+            lx = self._last_X
+            ptrs = getattr(self, "_solve_ptrs", None)
+            if ptrs is None or ptrs[0] is not lx:
+                if not (lx.flags.c_contiguous and lx.dtype == np.float64):
+                    lx = self._last_X = np.ascontiguousarray(lx, float)
+                ptrs = self._solve_ptrs = (lx, lx.ctypes.data,
+                                           self._ring_arrays()[5].ctypes.data)
+            out = self.model._numeric().solve_report(z, P, 1e-9, 80, mj, len(SAMPLE_T),
+                                                     ptrs[2], ptrs[1])
             if out is not None:
                 return out
         z, res = self.model.solve(z, P, reference=self.reference)

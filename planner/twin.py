@@ -164,6 +164,8 @@ class TwinSettings:
         base is reported, not hidden).
     tendon_max : N, a tension at or above this is reported (``tendon_saturated``); the
         tendon itself is a constraint of stiffness ``k_tendon`` and is not capped.
+    wall_friction_always : wall/ring Coulomb friction in every step (default: only while
+        the base advances, as in the quasi-static model).
     implicit_springs : add ``k * timestep`` to the damping of every joint spring and
         of the base servo (MuJoCo integrates damping implicitly, springs explicitly:
         with it each spring's step is backward Euler, stable at any stiffness; no
@@ -203,6 +205,7 @@ class TwinSettings:
     base_kp: float = 2.0e4
     base_force: float = 20.0
     tendon_max: float = 50.0
+    wall_friction_always: bool = False
     implicit_springs: bool = True
     guide_clearance: float = 5.0e-5
     lock_stiffness: float = 20.0
@@ -649,6 +652,8 @@ class TwinSim:
                 self.geom_ring[nid(obj.mjOBJ_GEOM, nm)] = ri
         for nm in ("guidel", "guider"):
             self.geom_guide[nid(obj.mjOBJ_GEOM, nm)] = True
+        self._fric_geoms = np.nonzero(~self.geom_guide)[0]
+        self._wall_friction(settings.wall_friction_always)
         self.site_tip = np.array([nid(obj.mjOBJ_SITE, f"tip{j}") for j in range(N)])
         self.body_seg = np.array([nid(obj.mjOBJ_BODY, f"seg{j}") for j in range(N)])
         self.body_roll = np.array([nid(obj.mjOBJ_BODY, f"roll{j}") for j in range(N)])
@@ -972,6 +977,15 @@ class TwinSim:
         self.step(n, on_step)
         self._weight = 0.0
 
+    def _wall_friction(self, on: bool) -> None:
+        """Switch the Coulomb friction of every wall and ring contact on (``mu_wall``)
+        or off.  The quasi-static model has wall friction only while the base advances
+        (docs/mechanics.md, "wall friction"); ``TwinSettings.wall_friction_always`` keeps
+        it on in every step (static friction then holds the body where the advance left
+        it)."""
+        mu = float(self.params.wall_friction) if on else 0.0
+        self.m.geom_friction[self._fric_geoms, 0] = mu
+
     # ---- primitive actions (paper Fig. 1 A2) ------------------------------
     def settle(self, duration: float | None = None) -> None:
         """Quasi-static settling after a step (zero time weight)."""
@@ -1029,8 +1043,10 @@ class TwinSim:
                 self.update_springs()
                 self._update_guide()
 
+        self._wall_friction(True)
         self._run("advance", n * self.m.opt.timestep,
                   slots * self.L / self.mech.base_speed, on_step)
+        self._wall_friction(self.st.wall_friction_always)
         self.sliders = []
         short = (a0 + slots * self.L) - float(self.d.qpos[self.slide_q])
         if abs(short) > 0.05 * self.L:

@@ -184,6 +184,11 @@ class TwinSettings:
         lip with an end face (the former 3 mm flat lip, or a 10 mm round lip whose
         45 deg flank the head met head-on) blocked the under-bent head on the sharp
         channels and the body buckled behind it (docs/twin.md).
+    ring_exit_angle : rad, the same on the ring's far side (20 deg, symmetric).  A steep
+        far side (70 deg, tried so that a tilted segment touches only the ring's edge, as
+        the quasi-static ring's one sample) made the bottom-ring cells worse on S-Sharp
+        (tendon-only 207 / 198 / 224 mN in phases 1-3 against qs NT / 16 / 9.5): the body
+        caught its edge.
     """
 
     timestep: float = 1.0e-3
@@ -211,6 +216,7 @@ class TwinSettings:
     lock_stiffness: float = 20.0
     nose_corner: float = 0.6
     ring_funnel_angle: float = math.radians(20.0)
+    ring_exit_angle: float = math.radians(20.0)
 
     def halved(self) -> TwinSettings:
         """The same replay with half the time step (for convergence checks)."""
@@ -346,6 +352,8 @@ def build_mjcf(problem, *, params: TwinParams | None = None,
     # an end face); a ring off every tube is a thin lip per side
     taper = math.tan(min(max(float(st.ring_funnel_angle), math.radians(1.0)),
                          math.radians(89.0)))
+    taper_out = math.tan(min(max(float(st.ring_exit_angle), math.radians(1.0)),
+                             math.radians(89.0)))
     on_channel = {ci: [] for ci in range(len(problem.channels))}  # ci -> (ri, s, R, h)
     for ri, cp in enumerate(problem.checkpoints):
         c = np.asarray(cp.position, float)
@@ -382,9 +390,9 @@ def build_mjcf(problem, *, params: TwinParams | None = None,
         grid = list(np.linspace(s[0], s[-1], npts))
         rings_here = on_channel[ci]
         for _ri, s_r, R_r, h in rings_here:   # wall breaks exactly at ring faces
-            reach = max(0.0, float(np.interp(s_r, s, np.asarray(ch.radius, float)))
-                        + extra - R_r) / taper
-            for x in (s_r - h - reach, s_r - h, s_r + h, s_r + h + reach):
+            step = max(0.0, float(np.interp(s_r, s, np.asarray(ch.radius, float)))
+                       + extra - R_r)
+            for x in (s_r - h - step / taper, s_r - h, s_r + h, s_r + h + step / taper_out):
                 if s[0] < x < s[-1]:
                     grid.append(x)
         grid = np.unique(np.asarray(grid))
@@ -392,7 +400,8 @@ def build_mjcf(problem, *, params: TwinParams | None = None,
         rad = rad + extra
         owner = np.full(len(grid), -1)        # ring owning the wall at each grid point
         for ri, s_r, R_r, h in rings_here:
-            prof = R_r + taper * np.maximum(np.abs(grid - s_r) - h, 0.0)
+            prof = R_r + np.where(grid < s_r, taper, taper_out) \
+                * np.maximum(np.abs(grid - s_r) - h, 0.0)
             take = (prof < rad + 1e-9) | (np.abs(grid - s_r) <= h + 1e-9)
             rad = np.where(take, np.minimum(rad, prof), rad)
             owner = np.where(take, ri, owner)
@@ -853,6 +862,7 @@ class TwinSim:
         rho = self.spec.fjm_radial
         r = self.spec.cap_radius
         F = np.zeros(self.N)
+        lat = np.zeros(self.N)
         mom = np.zeros(self.N)
         per_joint = fjm_friction_force(self.spec, self.mech, bend)   # same for every FJM
         for i, direction in self.sliders:
@@ -861,12 +871,21 @@ class TwinSim:
             mag = span * self.fric_scale * per_joint
             F += direction * mag
             mom += -rho * math.cos(f.azimuth) * direction * mag
-        for j in np.nonzero(F)[0]:
+            if direction > 0:
+                # the pushed (vented) FJM is compressed by the friction distal of each
+                # joint (head first: the joints before j) and presses the bent joint
+                # towards the outside of its bend with P_j |q_j| (capstan), as in the
+                # quasi-static model (planner.mechanics.ftl._friction_loads)
+                comp = np.cumsum(mag) - mag
+                lat += -np.sign(q) * comp * bend
+        for j in np.nonzero((F != 0.0) | (lat != 0.0))[0]:
             R = d.xmat[self.body_seg[j]].reshape(3, 3)
             t = R[:, 0]
             Rr = d.xmat[self.body_roll[j]].reshape(3, 3)
+            nrm = np.array([-Rr[1, 0], Rr[0, 0], 0.0])        # left normal, mid-joint heading
             contact = d.xpos[self.body_roll[j]] + r * Rr[:, 0]
-            self.mj.mj_applyFT(self.m, d, F[j] * t, np.array([0.0, 0.0, mom[j]]), contact,
+            self.mj.mj_applyFT(self.m, d, F[j] * t + lat[j] * nrm,
+                               np.array([0.0, 0.0, mom[j]]), contact,
                                int(self.body_seg[j]), out)
 
     # ---- stepping and recording ------------------------------------------

@@ -372,3 +372,20 @@ def test_full_c_gentle_replay_passes_the_protruding_ring_lips_regression(c_gentl
     res = twin.simulate(c_gentle, mode="tdcr")
     assert res.status == "ok", res.diagnostics
     assert res.forces_mn()["middle"]["phase2"] > 0.0     # it does press the middle ring
+
+
+def test_s_sharp_tendon_only_replay_neither_stalls_nor_saturates_regression(s_sharp):
+    """Bug (bench twin, params 1.20261214): S-Sharp tendon-only stalled -- the explicit
+    length-held tension T = k_tendon sp(x) rang between slack and its 50 N cap (the mode
+    k_tendon r^2 / I is ~(1500 rad/s)^2 at a 1 ms step), the head met the 8.5 mm ring
+    lips head-on, and the entry joint, locked with only 0.3 N m/rad, deployed bent
+    1.6 deg (a 0.18 mm jump of the tendon stretch): penetration 10.7 mm, 84 N on the top
+    ring, base shortfalls in cycles 8-12.  Now the tendon is a MuJoCo limit constraint of
+    stiffness k_tendon, rings are funnels, the stub is stiff: the replay completes."""
+    res = twin.simulate(s_sharp, mode="tdcr")
+    assert res.status == "ok", res.diagnostics.get("error")
+    assert not res.diagnostics["tendon_saturated"]
+    assert res.diagnostics["max_tension_n"] < 10.0
+    assert res.diagnostics["max_penetration_mm"] < 1.0
+    assert res.metrics["peak_ring_force_n"] < 5.0
+    assert res.forces_mn()["middle"]["phase2"] > 0.0      # it does press the middle ring

@@ -25,13 +25,15 @@ The model (all SI: m, rad, N, s; see ``docs/twin.md`` for the rationale)
   most proximal segment slides along the entry direction (position actuator).
   Joint ``j`` is the joint at the proximal end of body segment ``j`` (``j = 0``
   is the head's joint, ``j = N-1`` joins the base carrier).
-* **Walls.**  2D tubes become short thin boxes along both walls (inner faces on
-  the wall line, chords of <= ``wall_spacing``).  A ring coaxial with its tube takes
-  over the wall chords inside its thickness; a ring narrower than the tube (the
-  paper rig: walls widened by the fitted ``paper_rig_clearance``) is a round lip per
-  side (``TwinSettings.ring_lip_radius``).  Every touch of a ring is a contact with a ring geom.
-  Behind the entry the not-yet-deployed joints are locked and their segments ride in
-  a frictionless straight guide (the quasi-static model's rigid stub).
+* **Walls.**  2D tubes become short boxes along both walls (inner faces on the wall
+  line, chords of <= ``wall_spacing``, 5 mm thick so that nothing tunnels).  A ring is a
+  narrowing of its tube's own wall chords: the ring's inner radius over its thickness,
+  opening at ``TwinSettings.ring_funnel_angle`` (20 deg) back to the pathway wall on
+  both sides (the paper rig: walls widened by the fitted ``paper_rig_clearance``); the
+  chords of the narrowing are the ring's geoms, so every touch of a ring is a contact
+  with a ring geom.  Behind the entry the not-yet-deployed joints are locked (stiffly:
+  the quasi-static model's rigid stub) and their segments ride in a frictionless
+  straight guide.
 * **FJM jamming.**  Every FJM ``i`` is tracked as an object of its own: its
   insertion (tip position along the body), whether it is jammed, and, while
   jammed, the joint angles it captured at the moment of jamming, stored along
@@ -45,13 +47,18 @@ The model (all SI: m, rad, N, s; see ``docs/twin.md`` for the rationale)
 * **Tendons.**  The quasi-static model's law: one length-controlled tendon through
   every deployed joint, ``T = k_tendon * sp(sum_i c (l(q_i) - l(0)) + pull)``, the
   motor drawing in the eq. (1) length change that takes the head to its commanded
-  bend; applied as generalised torques with the exact eq. (1) moment arm
-  ``r sin(alpha - q/2)`` on both hinges of each rolling joint; loose after the jam in
-  FJM mode (Sec. III-C); in tendon-only mode the motor keeps the tendon length while the
-  base advances, so the held tendon keeps bending the body (docs/mechanics.md).
-* **Walls and friction.**  True Coulomb contact friction ``mu_wall``; the FJM channel
-  friction as the model's dead loads while an FJM slides through the body.
-* **Quasi-statics.**  Light segments, damped joints and slow, smooth motions; ring
+  bend.  MuJoCo solves it as a one-sided tendon-limit constraint (``x <= 0``), linearised
+  every step with the exact eq. (1) moment arms ``r sin(alpha - q/2)`` as coefficients
+  on both hinges of each rolling joint, its softness set so that its static stiffness is
+  ``k_tendon`` (:meth:`TwinSim._tendon_update`); loose after the jam in FJM mode
+  (Sec. III-C); in tendon-only mode the motor keeps the tendon length while the base
+  advances, so the held tendon keeps bending the body (docs/mechanics.md).
+* **Walls and friction.**  Coulomb contact friction ``mu_wall`` while the base
+  advances (the quasi-static model's wall friction acts only then); the FJM channel
+  friction and the extension's capstan load as the model's dead loads while an FJM
+  slides through the body.
+* **Quasi-statics.**  Light segments, damped joints (critical, plus ``k dt``: each
+  explicit spring step becomes backward Euler) and slow, smooth motions; ring
   forces are low-pass filtered (centred moving average) before aggregation with
   :func:`planner.metrics.force_table`; MuJoCo's warning counters (``data.warning``)
   fail the run.  ``docs/twin.md`` lists every choice and where the twin and the
@@ -112,8 +119,9 @@ class TwinParams:
         steering error and tendon coupling, the no-touch threshold and the real
         durations of every step, used as time weights of the per-segment means).
     wall_friction : Coulomb friction body/wall (default: the model's ``mu_wall``).  The
-        twin applies it as true contact friction in every step; the quasi-static model
-        as lagged dead loads while the body advances.
+        twin applies it as true contact friction while the base advances (every step
+        with ``TwinSettings.wall_friction_always``); the quasi-static model as lagged
+        dead loads while the body advances.
     """
 
     mech: object

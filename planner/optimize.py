@@ -979,8 +979,15 @@ class SimulatedForceModel(MechanicsForceModel):
         return np.concatenate([np.zeros(K + K * n + 1 + n), b, [self.mu]])
 
     def true_forces(self, bends):
+        """Simulated (stage peaks (K,) mN, mean mN) of the plan at ``bends``; an
+        unconverged simulation (``Prediction.status``) counts as infinite force, so such
+        a step or candidate is never accepted (counted in ``stats["unconverged"]``;
+        measured: 8 of 56 simulations on s_sharp, all of them > 800 mN)."""
         b = np.asarray(bends, float).ravel()
-        f, m, _ = self.simulate(b)
+        f, m, pred = self.simulate(b)
+        if pred.status != "ok":
+            self.stats["unconverged"] = self.stats.get("unconverged", 0) + 1
+            return np.full_like(f, np.inf), float("inf")
         self._secant(b, f, m)
         return f, m
 
@@ -1107,7 +1114,7 @@ def model_agreement(problem, mode: str = "fjm", *, steps_deg=(1.0, 3.0), n_dirs:
             d = rng.normal(size=n)
             d *= math.radians(step) / np.max(np.abs(d))
             b = np.clip(ref + d, -lim, lim)
-            f, _m = sim.true_forces(b)
+            f, _m, _p = sim.simulate(b)
             lin = float(np.max(f0 + J @ (b - ref)))
             cf, _cm = core.true_forces(b)
             pts.append({"kind": "perturbed", "step_deg": float(step), "sim_mN": float(f.max()),
@@ -1117,7 +1124,7 @@ def model_agreement(problem, mode: str = "fjm", *, steps_deg=(1.0, 3.0), n_dirs:
     for part in partitions:
         b = ChainNLP.project_bends(ref, part, lim)
         sim.set_context(part, "ES1")
-        f, _m = sim.true_forces(b)
+        f, _m, _p = sim.simulate(b)
         cf, _cm = core.true_forces(b)
         pts.append({"kind": "partition", "partition": list(part), "sim_mN": float(f.max()),
                     "core_mN": float(cf.max())})

@@ -62,3 +62,20 @@ def test_trust_region_steps_are_accepted_only_when_the_simulation_improves():
         if true < best:
             best = true
     assert math.isclose(best, rec.objective, rel_tol=1e-9, abs_tol=1e-9)
+
+
+def test_unconverged_simulation_counts_as_infinite_force():
+    """s_sharp, centre-line bends on the partition (2, 4, 4, 2): the simulation does not
+    converge (status "unconverged", peak 10347 mN measured); the NLP's true force of that
+    plan is infinite, so no trust-region step or screened candidate can land on it."""
+    prob = load_problem(ROOT / "problems" / "s_sharp.toml")
+    ref = np.asarray(prob.reference_bends(), float)
+    part = (2, 4, 4, 2)
+    fm = O.SimulatedForceModel(prob, "fjm", len(ref))
+    b = O.ChainNLP.project_bends(ref, part, prob.bend_limit)
+    fm.set_context(part, "ES1")
+    _f, _m, pred = fm.simulate(b)
+    assert pred.status == "unconverged"
+    f, m = fm.true_forces(b)
+    assert np.all(np.isinf(f)) and math.isinf(m)
+    assert fm.stats["unconverged"] == 1

@@ -281,6 +281,21 @@ class FtlSimulator:
                 return out
         return self._assign_py(P, mj, ev)
 
+    def __deepcopy__(self, memo):
+        """A copy that continues the execution independently (the optimiser resumes copies
+        taken at cycle starts).  The model, environment, spec and parameters are shared
+        (read-only; the compiled model holds ctypes handles); the compiled-assignment
+        context (``_akern``: addresses of this simulator's arrays) is rebuilt lazily."""
+        import copy
+        new = self.__class__.__new__(self.__class__)
+        memo[id(self)] = new
+        for o in (self.model, self.env, self.spec, self.params):
+            memo.setdefault(id(o), o)
+        for k, v in self.__dict__.items():
+            if k != "_akern":
+                new.__dict__[k] = copy.deepcopy(v, memo)
+        return new
+
     def _fast_ctx(self):
         """Arrays and addresses the compiled assignment needs (built once per simulator),
         or None if there is no compiled kernel."""

@@ -674,7 +674,8 @@ class CheckpointedSimulation:
     (:class:`planner.mechanics.ftl.FtlSimulator`, set up as ``planner.mechanics.simulate``
     sets it up) and keeps a copy of it at the start of every cycle (taken when ``run``
     sets ``cycle_index``); :meth:`resume` continues a copy with other cycles.  The copies
-    share the model, environment, spec and parameters (read-only).  The result must equal
+    share the model, environment, spec and parameters (read-only;
+    ``FtlSimulator.__deepcopy__``).  The result must equal
     ``simulate``'s: :class:`SimulatedForceModel` checks the base run against it and stops
     using checkpoints if they ever differ (``stats["checkpoint_mismatch"]``).
     """
@@ -706,21 +707,15 @@ class CheckpointedSimulation:
                 self._ci = v
 
             def _copy(self):
-                memo = {id(o): o for o in (self.model, self.env, self.env.rings, self.spec,
-                                           self.params)}
-                new = object.__new__(type(self))
-                for k, v in self.__dict__.items():
-                    if k == "records":
-                        v = []
-                    elif k == "snaps":
-                        v = None
-                    try:
-                        new.__dict__[k] = copy.deepcopy(v, memo)
-                    except (TypeError, ValueError):
-                        # a lazily built native cache (e.g. compiled-kernel pointers into
-                        # this simulator's own buffers): the copy builds its own
-                        pass
-                return new
+                # FtlSimulator.__deepcopy__ shares the model, environment, spec and
+                # parameters and rebuilds its compiled-kernel context (addresses of its
+                # own arrays) lazily; the records so far stay with the base run
+                recs, snaps = self.records, self.snaps
+                self.records, self.snaps = [], None
+                try:
+                    return copy.deepcopy(self)
+                finally:
+                    self.records, self.snaps = recs, snaps
 
         sim = _Snapshotting(self.spec, self.env, np.asarray(signed, float), cycles,
                             self.mode, self.params, record_rects=False)
@@ -773,8 +768,11 @@ class SimulatedForceModel(MechanicsForceModel):
     move together, which is the NLP's equal-bend constraint, so ``J`` is exact to first
     order in the feasible subspace), step ``fd_step`` rad (towards the inside of the
     bend limit).  :meth:`ChainNLP.solve`'s trust-region loop accepts a step only when
-    the *simulated* merit decreases (the simulator is the acceptance test).  Cost: one
-    simulation (~0.1 s, 12 slots) per cycle and linearisation.
+    the *simulated* merit decreases (the simulator is the acceptance test).  Cost per
+    linearisation: one base run plus one partial run per cycle (cycle c re-simulated
+    from a checkpoint, :class:`CheckpointedSimulation`, verified against ``simulate``).
+    An unconverged simulation counts as infinite force (:meth:`true_forces`).
+    ``stats`` counts simulations, resumed runs, linearisations and their time.
     """
 
     name = "mechanics-simulation"
@@ -1909,7 +1907,7 @@ def optimize(problem, search_result=None, mode: str = "fjm", solver: str = "ipop
     if local_rounds is None:      # 3D solves cost ~10x more and use the stand-in model
         local_rounds = 1 if problem.dim == 2 else 0
 
-    def explore(wb, label):
+    def explore(wb, label, rounds):
         """Screen the candidate partitions from warm start ``wb`` (+ local search), then
         refine the best ``refine_top``; returns (best, refined)."""
         # stage 1: screen every candidate partition (for a sequential force model with
@@ -1933,10 +1931,10 @@ def optimize(problem, search_result=None, mode: str = "fjm", solver: str = "ipop
                     f"{rec.solve_time_s * 1e3:.0f} ms")
         screened.sort(key=lambda r: r.total)
         best = screened[0] if screened else None
-        if best is not None and local_rounds > 0 and partitions == "dp":
+        if best is not None and rounds > 0 and partitions == "dp":
             seen = {r.partition: r for r in mine}
             best, n_ls = local_partition_search(nlp, best, seen, first, kmax, fpar0,
-                                                rounds=local_rounds, progress=progress)
+                                                rounds=rounds, progress=progress)
             records.extend(r for r in seen.values() if r not in records)
             screened = sorted([r for r in seen.values() if r.success], key=lambda r: r.total)
             say(f"local search over partitions: {n_ls} more candidates, best "
@@ -1959,9 +1957,11 @@ def optimize(problem, search_result=None, mode: str = "fjm", solver: str = "ipop
             refined = screened[: max(1, int(refine_top))]
         return best, refined
 
-    best, refined = explore(warm_bends, warm_source)
+    best, refined = explore(warm_bends, warm_source, local_rounds)
     if other_start is not None and getattr(fm, "second_start", False):
-        best2, refined2 = explore(other_start[1], other_start[0])
+        r2 = getattr(fm, "second_local_rounds", None)
+        best2, refined2 = explore(other_start[1], other_start[0],
+                                  local_rounds if r2 is None else r2)
         refined = refined + refined2
         if best2 is not None and (best is None or best2.total < best.total):
             best = best2

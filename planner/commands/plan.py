@@ -330,10 +330,36 @@ def stage_optimize(ctx: PlanContext) -> None:
         ratio = f"{t / f:.1f}x" if f > 0 else "n/a"
         ctx.summary.append(f"predicted peak wall force: FJM-assisted {f:.1f} mN vs tendon-only "
                            f"{t:.1f} mN (tendon-only / FJM {ratio}; this plan: {a.mode})")
+        base = _tendon_only_baseline(ctx.problem, O)
+        if base is not None:
+            # the paper's tendon-only baseline: the same channel driven as a plain TDCR
+            # along its centre line, one segment per cycle (the plan's own cycles run
+            # tendon-only steer several joints with one pull, which no TDCR would do)
+            bp = 1e3 * float(base.metrics["peak_wall_force_n"])
+            ctx.plan["predicted"]["tendon_only_naive"] = {
+                "peak_mN": bp, "mean_mN": 1e3 * float(base.metrics["mean_wall_force_n"]),
+                "status": base.status,
+                "note": "the problem's centre line (reference bends), one segment per cycle, "
+                        "as a tendon-only robot"}
+            r2 = f"{bp / f:.1f}x" if f > 0 else "n/a"
+            ctx.summary.append(f"tendon-only baseline (centre line, one segment per cycle): "
+                               f"{bp:.1f} mN (baseline / FJM-assisted plan {r2})")
     else:
         obj = res.objective.get("force_peak_mN", float("nan"))
         ctx.summary.append("predicted peak wall force: not available (the mechanics model is "
                            f"planar); NLP objective {obj:.1f} mN ({s.get('force_model')})")
+
+
+def _tendon_only_baseline(problem, O):
+    """The naive plan (reference bends, one segment per cycle) simulated tendon-only, or
+    None (3D, or no reference bends)."""
+    if problem.dim != 2:
+        return None
+    try:
+        th, g, cyc, _ref = O.naive_plan(problem)
+    except Exception:  # noqa: BLE001 - a problem without reference bends has no baseline
+        return None
+    return O.predict(problem, th, g, cyc, mode="tdcr", record_rects=False)
 
 
 def stage_schedule(ctx: PlanContext) -> None:

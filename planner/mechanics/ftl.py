@@ -319,7 +319,7 @@ class FtlSimulator:
         return None if kc[0] is None else kc
 
     def _take_assignment(self, mj, bufs):
-        idx, s, X, rk = (b.copy() for b in bufs)
+        idx, s, X, rk = bufs[0].copy(), bufs[1].copy(), bufs[2].copy(), bufs[3].copy()
         self._ring_of = rk
         self._last_s = s
         self._last_X = X[: mj * len(SAMPLE_T)]
@@ -484,9 +484,7 @@ class FtlSimulator:
         self.max_residual = max(self.max_residual, res)
         if res > 1e-6:
             self.unconverged += 1
-        zb = self.z_by_body
-        for i, qi in enumerate(z[:mj].tolist()):
-            zb[mj - 1 - i] = qi
+        self.z_by_body.update(zip(range(mj - 1, -1, -1), z[:mj].tolist(), strict=True))
         self.T = np.array(z[self.N:], float)
         self._record(kind, duration, P, z, mj, res)
 
@@ -547,11 +545,9 @@ class FtlSimulator:
         sf = ev["samp_f"].ravel()[: mj * S].reshape(mj, S)
         if copy:
             sf = sf.copy()
-        phi = ev["phi"][:mj, 0].tolist()
-        fn, ph = self.fn_by_body, self.phi_by_body
-        for i in range(mj):
-            fn[mj - 1 - i] = sf[i]
-            ph[mj - 1 - i] = phi[i]
+        ids = range(mj - 1, -1, -1)
+        self.fn_by_body.update(zip(ids, sf, strict=True))
+        self.phi_by_body.update(zip(ids, ev["phi"][:mj, 0].tolist(), strict=True))
 
     def _stub_pole(self, P):
         """Distal pole (2,) m of the entry stub for parameters ``P``."""

@@ -25,13 +25,15 @@ The model (all SI: m, rad, N, s; see ``docs/twin.md`` for the rationale)
   most proximal segment slides along the entry direction (position actuator).
   Joint ``j`` is the joint at the proximal end of body segment ``j`` (``j = 0``
   is the head's joint, ``j = N-1`` joins the base carrier).
-* **Walls.**  2D tubes become short thin boxes along both walls (inner faces on
-  the wall line, chords of <= ``wall_spacing``).  A ring coaxial with its tube takes
-  over the wall chords inside its thickness; a ring narrower than the tube (the
-  paper rig: walls widened by the fitted ``paper_rig_clearance``) is a round lip per
-  side (``TwinSettings.ring_lip_radius``).  Every touch of a ring is a contact with a ring geom.
-  Behind the entry the not-yet-deployed joints are locked and their segments ride in
-  a frictionless straight guide (the quasi-static model's rigid stub).
+* **Walls.**  2D tubes become short boxes along both walls (inner faces on the wall
+  line, chords of <= ``wall_spacing``, 5 mm thick so that nothing tunnels).  A ring is a
+  narrowing of its tube's own wall chords: the ring's inner radius over its thickness,
+  opening at ``TwinSettings.ring_funnel_angle`` (20 deg) back to the pathway wall on
+  both sides (the paper rig: walls widened by the fitted ``paper_rig_clearance``); the
+  chords of the narrowing are the ring's geoms, so every touch of a ring is a contact
+  with a ring geom.  Behind the entry the not-yet-deployed joints are locked (stiffly:
+  the quasi-static model's rigid stub) and their segments ride in a frictionless
+  straight guide.
 * **FJM jamming.**  Every FJM ``i`` is tracked as an object of its own: its
   insertion (tip position along the body), whether it is jammed, and, while
   jammed, the joint angles it captured at the moment of jamming, stored along
@@ -45,13 +47,18 @@ The model (all SI: m, rad, N, s; see ``docs/twin.md`` for the rationale)
 * **Tendons.**  The quasi-static model's law: one length-controlled tendon through
   every deployed joint, ``T = k_tendon * sp(sum_i c (l(q_i) - l(0)) + pull)``, the
   motor drawing in the eq. (1) length change that takes the head to its commanded
-  bend; applied as generalised torques with the exact eq. (1) moment arm
-  ``r sin(alpha - q/2)`` on both hinges of each rolling joint; loose after the jam in
-  FJM mode (Sec. III-C); in tendon-only mode the motor keeps the tendon length while the
-  base advances, so the held tendon keeps bending the body (docs/mechanics.md).
-* **Walls and friction.**  True Coulomb contact friction ``mu_wall``; the FJM channel
-  friction as the model's dead loads while an FJM slides through the body.
-* **Quasi-statics.**  Light segments, damped joints and slow, smooth motions; ring
+  bend.  MuJoCo solves it as a one-sided tendon-limit constraint (``x <= 0``), linearised
+  every step with the exact eq. (1) moment arms ``r sin(alpha - q/2)`` as coefficients
+  on both hinges of each rolling joint, its softness set so that its static stiffness is
+  ``k_tendon`` (:meth:`TwinSim._tendon_update`); loose after the jam in FJM mode
+  (Sec. III-C); in tendon-only mode the motor keeps the tendon length while the base
+  advances, so the held tendon keeps bending the body (docs/mechanics.md).
+* **Walls and friction.**  Coulomb contact friction ``mu_wall`` while the base
+  advances (the quasi-static model's wall friction acts only then); the FJM channel
+  friction and the extension's capstan load as the model's dead loads while an FJM
+  slides through the body.
+* **Quasi-statics.**  Light segments, damped joints (critical, plus ``k dt``: each
+  explicit spring step becomes backward Euler) and slow, smooth motions; ring
   forces are low-pass filtered (centred moving average) before aggregation with
   :func:`planner.metrics.force_table`; MuJoCo's warning counters (``data.warning``)
   fail the run.  ``docs/twin.md`` lists every choice and where the twin and the
@@ -112,8 +119,9 @@ class TwinParams:
         steering error and tendon coupling, the no-touch threshold and the real
         durations of every step, used as time weights of the per-segment means).
     wall_friction : Coulomb friction body/wall (default: the model's ``mu_wall``).  The
-        twin applies it as true contact friction in every step; the quasi-static model
-        as lagged dead loads while the body advances.
+        twin applies it as true contact friction while the base advances (every step
+        with ``TwinSettings.wall_friction_always``); the quasi-static model as lagged
+        dead loads while the body advances.
     """
 
     mech: object
@@ -164,6 +172,8 @@ class TwinSettings:
         base is reported, not hidden).
     tendon_max : N, a tension at or above this is reported (``tendon_saturated``); the
         tendon itself is a constraint of stiffness ``k_tendon`` and is not capped.
+    wall_friction_always : wall/ring Coulomb friction in every step (default: only while
+        the base advances, as in the quasi-static model).
     implicit_springs : add ``k * timestep`` to the damping of every joint spring and
         of the base servo (MuJoCo integrates damping implicitly, springs explicitly:
         with it each spring's step is backward Euler, stable at any stiffness; no
@@ -182,6 +192,11 @@ class TwinSettings:
         lip with an end face (the former 3 mm flat lip, or a 10 mm round lip whose
         45 deg flank the head met head-on) blocked the under-bent head on the sharp
         channels and the body buckled behind it (docs/twin.md).
+    ring_exit_angle : rad, the same on the ring's far side (20 deg, symmetric).  A steep
+        far side (70 deg, tried so that a tilted segment touches only the ring's edge, as
+        the quasi-static ring's one sample) made the bottom-ring cells worse on S-Sharp
+        (tendon-only 207 / 198 / 224 mN in phases 1-3 against qs NT / 16 / 9.5): the body
+        caught its edge.
     """
 
     timestep: float = 1.0e-3
@@ -203,11 +218,13 @@ class TwinSettings:
     base_kp: float = 2.0e4
     base_force: float = 20.0
     tendon_max: float = 50.0
+    wall_friction_always: bool = False
     implicit_springs: bool = True
     guide_clearance: float = 5.0e-5
     lock_stiffness: float = 20.0
     nose_corner: float = 0.6
     ring_funnel_angle: float = math.radians(20.0)
+    ring_exit_angle: float = math.radians(20.0)
 
     def halved(self) -> TwinSettings:
         """The same replay with half the time step (for convergence checks)."""
@@ -343,6 +360,8 @@ def build_mjcf(problem, *, params: TwinParams | None = None,
     # an end face); a ring off every tube is a thin lip per side
     taper = math.tan(min(max(float(st.ring_funnel_angle), math.radians(1.0)),
                          math.radians(89.0)))
+    taper_out = math.tan(min(max(float(st.ring_exit_angle), math.radians(1.0)),
+                             math.radians(89.0)))
     on_channel = {ci: [] for ci in range(len(problem.channels))}  # ci -> (ri, s, R, h)
     for ri, cp in enumerate(problem.checkpoints):
         c = np.asarray(cp.position, float)
@@ -379,9 +398,9 @@ def build_mjcf(problem, *, params: TwinParams | None = None,
         grid = list(np.linspace(s[0], s[-1], npts))
         rings_here = on_channel[ci]
         for _ri, s_r, R_r, h in rings_here:   # wall breaks exactly at ring faces
-            reach = max(0.0, float(np.interp(s_r, s, np.asarray(ch.radius, float)))
-                        + extra - R_r) / taper
-            for x in (s_r - h - reach, s_r - h, s_r + h, s_r + h + reach):
+            step = max(0.0, float(np.interp(s_r, s, np.asarray(ch.radius, float)))
+                       + extra - R_r)
+            for x in (s_r - h - step / taper, s_r - h, s_r + h, s_r + h + step / taper_out):
                 if s[0] < x < s[-1]:
                     grid.append(x)
         grid = np.unique(np.asarray(grid))
@@ -389,7 +408,8 @@ def build_mjcf(problem, *, params: TwinParams | None = None,
         rad = rad + extra
         owner = np.full(len(grid), -1)        # ring owning the wall at each grid point
         for ri, s_r, R_r, h in rings_here:
-            prof = R_r + taper * np.maximum(np.abs(grid - s_r) - h, 0.0)
+            prof = R_r + np.where(grid < s_r, taper, taper_out) \
+                * np.maximum(np.abs(grid - s_r) - h, 0.0)
             take = (prof < rad + 1e-9) | (np.abs(grid - s_r) <= h + 1e-9)
             rad = np.where(take, np.minimum(rad, prof), rad)
             owner = np.where(take, ri, owner)
@@ -649,6 +669,8 @@ class TwinSim:
                 self.geom_ring[nid(obj.mjOBJ_GEOM, nm)] = ri
         for nm in ("guidel", "guider"):
             self.geom_guide[nid(obj.mjOBJ_GEOM, nm)] = True
+        self._fric_geoms = np.nonzero(~self.geom_guide)[0]
+        self._wall_friction(settings.wall_friction_always)
         self.site_tip = np.array([nid(obj.mjOBJ_SITE, f"tip{j}") for j in range(N)])
         self.body_seg = np.array([nid(obj.mjOBJ_BODY, f"seg{j}") for j in range(N)])
         self.body_roll = np.array([nid(obj.mjOBJ_BODY, f"roll{j}") for j in range(N)])
@@ -848,6 +870,7 @@ class TwinSim:
         rho = self.spec.fjm_radial
         r = self.spec.cap_radius
         F = np.zeros(self.N)
+        lat = np.zeros(self.N)
         mom = np.zeros(self.N)
         per_joint = fjm_friction_force(self.spec, self.mech, bend)   # same for every FJM
         for i, direction in self.sliders:
@@ -856,12 +879,21 @@ class TwinSim:
             mag = span * self.fric_scale * per_joint
             F += direction * mag
             mom += -rho * math.cos(f.azimuth) * direction * mag
-        for j in np.nonzero(F)[0]:
+            if direction > 0:
+                # the pushed (vented) FJM is compressed by the friction distal of each
+                # joint (head first: the joints before j) and presses the bent joint
+                # towards the outside of its bend with P_j |q_j| (capstan), as in the
+                # quasi-static model (planner.mechanics.ftl._friction_loads)
+                comp = np.cumsum(mag) - mag
+                lat += -np.sign(q) * comp * bend
+        for j in np.nonzero((F != 0.0) | (lat != 0.0))[0]:
             R = d.xmat[self.body_seg[j]].reshape(3, 3)
             t = R[:, 0]
             Rr = d.xmat[self.body_roll[j]].reshape(3, 3)
+            nrm = np.array([-Rr[1, 0], Rr[0, 0], 0.0])        # left normal, mid-joint heading
             contact = d.xpos[self.body_roll[j]] + r * Rr[:, 0]
-            self.mj.mj_applyFT(self.m, d, F[j] * t, np.array([0.0, 0.0, mom[j]]), contact,
+            self.mj.mj_applyFT(self.m, d, F[j] * t + lat[j] * nrm,
+                               np.array([0.0, 0.0, mom[j]]), contact,
                                int(self.body_seg[j]), out)
 
     # ---- stepping and recording ------------------------------------------
@@ -972,6 +1004,15 @@ class TwinSim:
         self.step(n, on_step)
         self._weight = 0.0
 
+    def _wall_friction(self, on: bool) -> None:
+        """Switch the Coulomb friction of every wall and ring contact on (``mu_wall``)
+        or off.  The quasi-static model has wall friction only while the base advances
+        (docs/mechanics.md, "wall friction"); ``TwinSettings.wall_friction_always`` keeps
+        it on in every step (static friction then holds the body where the advance left
+        it)."""
+        mu = float(self.params.wall_friction) if on else 0.0
+        self.m.geom_friction[self._fric_geoms, 0] = mu
+
     # ---- primitive actions (paper Fig. 1 A2) ------------------------------
     def settle(self, duration: float | None = None) -> None:
         """Quasi-static settling after a step (zero time weight)."""
@@ -1029,8 +1070,10 @@ class TwinSim:
                 self.update_springs()
                 self._update_guide()
 
+        self._wall_friction(True)
         self._run("advance", n * self.m.opt.timestep,
                   slots * self.L / self.mech.base_speed, on_step)
+        self._wall_friction(self.st.wall_friction_always)
         self.sliders = []
         short = (a0 + slots * self.L) - float(self.d.qpos[self.slide_q])
         if abs(short) > 0.05 * self.L:

@@ -229,10 +229,15 @@ def test_rasterise_kernel_gives_the_numpy_grid():
     rng = np.random.default_rng(1)
     lo, res = np.array([-0.05, -0.06]), 2.5e-4
     shape = (int(0.15 / res), int(0.14 / res))
-    for _ in range(20):
+    for trial in range(24):
         k = int(rng.integers(1, 30))
+        h = rng.uniform(-4, 4, k)
+        if trial % 3 == 0:      # axis-parallel and diagonal rectangles (degenerate rows)
+            h = rng.choice([0.0, math.pi / 2, math.pi, -math.pi / 2, math.pi / 4, 1e-12], k)
         rects = np.column_stack([rng.uniform(-0.02, 0.05, k), rng.uniform(-0.03, 0.04, k),
-                                 rng.uniform(-4, 4, k), rng.uniform(0, 0.02, k)])
+                                 h, rng.uniform(0, 0.02, k)])
+        if trial % 4 == 1:      # corners on cell edges
+            rects[:, :2] = np.round(rects[:, :2] / res) * res + lo
         ref = np.zeros(shape, bool)
         for r in rects:
             ref |= metrics.rasterise(r[None, :], lo, shape, res, 0.015)
@@ -283,3 +288,41 @@ def test_without_a_compiler_the_fallback_path_gives_the_same_prediction(monkeypa
     assert abs(fast.metrics["mean_wall_force_n"] - plain["mean"]) <= 1e-6 * plain["mean"]
     assert abs(fast.metrics["peak_wall_force_n"] - plain["peak"]) <= 1e-6 * plain["peak"]
     np.testing.assert_allclose(fast.steps[-1].q, plain["q"], rtol=0, atol=1e-8)
+
+
+def test_deepcopied_simulator_has_its_own_compiled_buffers():
+    """Regression: planner.optimize deep-copies simulators as checkpoints; with the fast
+    path's cached ctypes handles that raised "ValueError: ctypes objects containing
+    pointers cannot be pickled" (and a copy must not write into the original's buffers).
+    A copy taken mid-run and the original both finish exactly like an uncopied run."""
+    import copy
+
+    from planner.mechanics import cycles_from_path
+    from planner.mechanics.ftl import FtlSimulator
+    sb = np.array([10, 12, -8, 14, 9, -12, 11, 13, -10, 8, 12, 14], float) * DEG
+    env = reference_env(SPEC, sb)
+    assert _fast_ready(SPEC, 12)
+    params = load_params()
+
+    def make():
+        return FtlSimulator(SPEC, env, sb, cycles_from_path(sb), "tdcr", params)
+
+    sim = make()
+    sim.solve_state("start", 0.0)
+    sim.ell = 3.0
+    sim.solve_state("advance", 1.0)          # fast caches exist now
+    assert getattr(sim, "_akern", None) is not None
+    twin = copy.deepcopy(sim, {id(o): o for o in (sim.model, env, env.rings, SPEC, params)})
+    assert "_akern" not in twin.__dict__
+    for s in (sim, twin):
+        s.ell = 5.0
+        s.solve_state("advance", 1.0)
+    a, b = sim.records[-1], twin.records[-1]
+    np.testing.assert_array_equal(a.q, b.q)
+    assert a.wall_force == b.wall_force
+    ref = make()
+    ref.solve_state("start", 0.0)
+    for ell in (3.0, 5.0):
+        ref.ell = ell
+        ref.solve_state("advance", 1.0)
+    np.testing.assert_array_equal(ref.records[-1].q, a.q)

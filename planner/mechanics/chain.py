@@ -718,7 +718,32 @@ void jsnake_rasterise(int k, const double *rects, double ox, double oy, int ny, 
     for (int j = j0; j < j1; ++j) {
       double Y = ys[j] - y;
       unsigned char *row = grid + (long long)j * nx;
-      for (int i = i0; i < i1; ++i) {
+      /* the cells that can pass on this row: the X interval where 0 <= a <= ln and
+         |b| <= hw (a, b linear in X), widened by 2 cells against round-off; the exact
+         test below decides every cell in it, so the grid is the same */
+      double xlo = -1e300, xhi = 1e300;
+      if (fabs(c) > 1e-9) {
+        double t0 = (0.0 - Y * s) / c, t1 = (ln - Y * s) / c;
+        double a0 = t0 < t1 ? t0 : t1, a1 = t0 < t1 ? t1 : t0;
+        if (a0 > xlo) xlo = a0;
+        if (a1 < xhi) xhi = a1;
+      }
+      if (fabs(s) > 1e-9) {
+        double t0 = (Y * c - hw) / s, t1 = (Y * c + hw) / s;
+        double b0 = t0 < t1 ? t0 : t1, b1 = t0 < t1 ? t1 : t0;
+        if (b0 > xlo) xlo = b0;
+        if (b1 < xhi) xhi = b1;
+      }
+      int ia = i0, ib = i1;
+      if (xlo > -1e299) {
+        double f = (x + xlo - ox) / res - 2.0;
+        if (f > (double)ia) ia = f < (double)ib ? (int)f : ib;
+      }
+      if (xhi < 1e299) {
+        double f = (x + xhi - ox) / res + 3.0;
+        if (f < (double)ib) ib = f > (double)ia ? (int)f : ia;
+      }
+      for (int i = ia; i < ib; ++i) {
         double X = xs[i] - x;
         double a = X * c + Y * s;
         double b = (-X) * s + Y * c;

@@ -173,6 +173,17 @@ class FtlSimulator:
         self.cycle_index = -1
         self.loads = None
 
+    #: per-object caches of the fast numerics (ctypes handles, buffer addresses): never
+    #: copied or pickled -- a copy rebuilds its own (planner.optimize deep-copies
+    #: simulators as checkpoints)
+    _FAST_CACHES = ("_akern", "_solve_ptrs")
+
+    def __getstate__(self):
+        st = self.__dict__.copy()
+        for k in self._FAST_CACHES:
+            st.pop(k, None)
+        return st
+
     # ------------------------------------------------------------------ params
     def _static_params(self):
         m, sl, p = self.model, self.sl, self.model.empty_params()

@@ -313,7 +313,7 @@ def test_deepcopied_simulator_has_its_own_compiled_buffers():
     sim.solve_state("advance", 1.0)          # fast caches exist now
     assert getattr(sim, "_akern", None) is not None
     twin = copy.deepcopy(sim, {id(o): o for o in (sim.model, env, env.rings, SPEC, params)})
-    assert "_akern" not in twin.__dict__
+    assert "_akern" not in twin.__dict__ and "_solve_ptrs" not in twin.__dict__
     for s in (sim, twin):
         s.ell = 5.0
         s.solve_state("advance", 1.0)

@@ -295,15 +295,16 @@ class FtlSimulator:
     def __deepcopy__(self, memo):
         """A copy that continues the execution independently (the optimiser resumes copies
         taken at cycle starts).  The model, environment, spec and parameters are shared
-        (read-only; the compiled model holds ctypes handles); the compiled-assignment
-        context (``_akern``: addresses of this simulator's arrays) is rebuilt lazily."""
+        (read-only; the compiled model holds ctypes handles); the fast path's caches
+        (``_FAST_CACHES``: ctypes handles and addresses of this simulator's arrays, which
+        a copy must neither write into nor read from) are rebuilt lazily."""
         import copy
         new = self.__class__.__new__(self.__class__)
         memo[id(self)] = new
         for o in (self.model, self.env, self.spec, self.params):
             memo.setdefault(id(o), o)
         for k, v in self.__dict__.items():
-            if k != "_akern":
+            if k not in self._FAST_CACHES:
                 new.__dict__[k] = copy.deepcopy(v, memo)
         return new
 

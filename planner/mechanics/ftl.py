@@ -586,16 +586,19 @@ class FtlSimulator:
         return st[0] + P[st[2]] * st[1]
 
     def _rects(self, ev, mj, stub_pole, P):
+        """Body rectangles (k, 4) rows (x, y, heading, length) m, rad of the state for
+        lambda_FTL: the entry stub (if any), then the deployed segments."""
         e = self.env.entry
-        out = []
         s_first = float(P[self.sl["s_first"]][0])
-        if s_first > 1e-9:
-            a = np.array([e[0], e[1]])
-            out.append([a[0], a[1], e[2], s_first])
-        for i in range(mj):
-            pm = ev["pm"][i]
-            out.append([pm[0], pm[1], float(ev["phi"][i, 0]), self.L])
-        return np.asarray(out, float).reshape(-1, 4)
+        stub = s_first > 1e-9
+        out = np.empty((mj + int(stub), 4))
+        if stub:
+            out[0] = (e[0], e[1], e[2], s_first)
+        seg = out[int(stub):]
+        seg[:, :2] = ev["pm"][:mj]
+        seg[:, 2] = ev["phi"][:mj, 0]
+        seg[:, 3] = self.L
+        return out
 
     # ------------------------------------------------------------------ friction loads
     def _friction_loads(self, sliders, direction):

@@ -36,6 +36,10 @@ def register(sub) -> None:
                    help="built-in emulator only: multiply physical durations by X (default 1)")
     p.add_argument("--faults", metavar="SPEC", default=None,
                    help="built-in emulator only: random fault rates (see `jsnake emulate`)")
+    p.add_argument("--sensors", choices=("none", "twin"), default="none",
+                   help="built-in emulator only: what its checkpoint force sensors read "
+                        "(none: 0 mN; twin: the plan replayed first in the MuJoCo twin, "
+                        "docs/twin.md -- needs the 'twin' extra and the plan's problem file)")
     p.add_argument("--window", type=int, default=8,
                    help="most unfinished commands on the board at once (default 8)")
     p.add_argument("--quiet", action="store_true", help="no progress display")
@@ -153,6 +157,22 @@ class _ProgressPrinter:
         self.stream.flush()
 
 
+def _twin_sensors(path: str, data):
+    """Emulator sensor model fed by a MuJoCo replay of the plan at ``path``
+    (:func:`planner.twin.emulator_sensor_model`; the twin's owner's addition)."""
+    from ..twin import emulator_sensor_model
+    from .simulate import _load_input
+    problem, bends, dirs, cycles, _kind = _load_input(path)
+    mode = None
+    if isinstance(data, dict):
+        mode = data.get("mode") or (data.get("predicted") or {}).get("mode")
+    print("jsnake execute: replaying the plan in the MuJoCo twin for the sensor readings",
+          file=sys.stderr)
+    return emulator_sensor_model(problem, bends, dirs, cycles,
+                                 mode=mode if mode in ("fjm", "tdcr") else "fjm",
+                                 strategy=None)
+
+
 def run(args) -> int:
     from hw.driver import Driver
     from hw.emulator import Emulator
@@ -177,11 +197,18 @@ def run(args) -> int:
                                 f"{Path(args.journal) / 'execute.jsonl'}.", field="--journal")
         if not args.resume:
             check_output_file(args.journal, "--journal", what="journal")
+    sensor_kw = {}
+    if getattr(args, "sensors", "none") == "twin":
+        if args.port is not None:
+            raise BadInputError("--sensors twin only applies to the built-in emulator (without "
+                                "--port); `jsnake emulate` has its own sensors.",
+                                field="--sensors")
+        sensor_kw["sensor_model"] = _twin_sensors(args.plan, data)
     emu = None
     try:
         if args.port is None:
             emu = Emulator(time_scale=args.time_scale, faults=args.faults,
-                           table=board_table_for_plan(args.plan, data))
+                           table=board_table_for_plan(args.plan, data), **sensor_kw)
             port = emu.start()
             print(f"jsnake execute: built-in emulator on {port} (time scale "
                   f"{args.time_scale:g})", file=sys.stderr)

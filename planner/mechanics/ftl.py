@@ -116,8 +116,12 @@ def fjm_friction_mean(spec, params, bend):
     passages grow 3.6x more than the inner ones) makes the extension order matter far
     more than Table II shows ("the forwarding order of FJMs has only a minor impact",
     Sec. V-B)."""
-    azs = spec.fjm_azimuths
-    return sum(fjm_friction(spec, params, bend, az) for az in azs) / len(azs)
+    azs = np.asarray(spec.fjm_azimuths, float)
+    # one broadcast call (rows: channels), summed row by row as sum() over the channels
+    # did (bit-identical; speed, issue 4): (n_fjm, ...) -> (...)
+    fr = fjm_friction(spec, params, np.asarray(bend, float)[None, ...],
+                      azs.reshape((-1,) + (1,) * np.ndim(bend)))
+    return fr.sum(0) / len(azs)
 
 
 class FtlSimulator:
@@ -206,22 +210,21 @@ class FtlSimulator:
 
     def _params(self, q_guess):
         sl, P = self.sl, self.base_p.copy()
-        n = self.N
         mj, frac, u = self._joint_world()
-        K = np.ones(n)
-        Q = np.zeros(n)
         Kf, KQ = self._fjm_terms(u)
+        K, Q = P[sl["K"]], P[sl["Q"]]            # views: filled in place
         K[:mj] = self.params.k_body + Kf
+        K[mj:] = 1.0
         Q[:mj] = KQ / K[:mj]
-        P[sl["K"]], P[sl["Q"]] = K, Q
-        on = np.zeros(n)
+        Q[mj:] = 0.0
+        on = P[sl["seg_on"]]
         on[:mj] = 1.0
-        P[sl["seg_on"]] = on
+        on[mj:] = 0.0
         P[sl["s_first"]] = frac * self.L
         # tendon (anchored in the tip segment: one tension through every deployed joint)
-        tc = np.zeros(n)
+        tc = P[sl["tc"]]
         tc[:mj] = self.params.tendon_coupling
-        P[sl["tc"]] = tc
+        tc[mj:] = 0.0
         P[sl["steer"]] = self.tendon_held if mj else 0.0
         P[sl["pull"]] = self.tendon_pull
         P[sl["kt"]] = self.params.k_tendon
@@ -262,18 +265,40 @@ class FtlSimulator:
         parameters), to save an evaluation.  Returns (idx (N S,) tube sample of every body
         sample (0 where not deployed), s (N S,) m their route arc length).
 
-        Runs in one compiled call (``chain.assign_state_kernel``) unless ``reference`` or
-        a sample needs the global search; :meth:`_assign_py` is the numpy reference."""
+        Fast path (not ``reference``): the report and the assignment in one compiled call
+        (or the assignment alone when ``ev`` is given); :meth:`_assign_py` is the numpy
+        reference, also used when a sample needs the global search."""
+        fast = not self.reference and mj
         if ev is None:
+            if fast:
+                out = self._report_assign(P, z, mj)
+                if out is not None:
+                    return out
             ev = self.model.evaluate(z, P, reference=self.reference)
-        if not self.reference and mj:
+        if fast:
             out = self._assign_fast(P, mj, ev)
             if out is not None:
                 return out
         return self._assign_py(P, mj, ev)
 
-    def _assign_fast(self, P, mj, ev):
-        """:meth:`_assign` in the compiled kernel; None to fall back to numpy."""
+    def __deepcopy__(self, memo):
+        """A copy that continues the execution independently (the optimiser resumes copies
+        taken at cycle starts).  The model, environment, spec and parameters are shared
+        (read-only; the compiled model holds ctypes handles); the compiled-assignment
+        context (``_akern``: addresses of this simulator's arrays) is rebuilt lazily."""
+        import copy
+        new = self.__class__.__new__(self.__class__)
+        memo[id(self)] = new
+        for o in (self.model, self.env, self.spec, self.params):
+            memo.setdefault(id(o), o)
+        for k, v in self.__dict__.items():
+            if k != "_akern":
+                new.__dict__[k] = copy.deepcopy(v, memo)
+        return new
+
+    def _fast_ctx(self):
+        """Arrays and addresses the compiled assignment needs (built once per simulator),
+        or None if there is no compiled kernel."""
         kc = getattr(self, "_akern", None)
         if kc is None:
             from .chain import assign_state_kernel
@@ -293,31 +318,82 @@ class FtlSimulator:
                     "samp_R", "samp_w")], np.int64)
                 bufs = (np.zeros(self.N * S, np.int64), np.zeros(self.N * S),
                         np.zeros((self.N * S, 2)), np.zeros(self.N, np.int64))
-                keep = (ra, T, off, bufs)
                 eptrs = _KERN_BY_ENV[env][2]
-                kc = (fn, keep, int(math.ceil(0.008 / env._ds)), len(env.s), eptrs,
-                      T.ctypes.data, ra[5].ctypes.data,
+                k = int(math.ceil(0.008 / env._ds))
+                ints = (self.N, S, k, len(env.s), len(self.rings))
+                ctx = np.array([T.ctypes.data, ra[5].ctypes.data, *eptrs,
+                                *(a.ctypes.data for a in ra[:5]), off.ctypes.data, *ints],
+                               np.int64)
+                dctx = np.array([self.L, self.tube_extra])
+                keep = (ra, T, off, bufs, _KERN_BY_ENV[env])
+                kc = (fn, keep, k, len(env.s), eptrs, T.ctypes.data, ra[5].ctypes.data,
                       tuple(a.ctypes.data for a in ra[:5]), off.ctypes.data,
-                      tuple(b.ctypes.data for b in bufs), bufs)
+                      tuple(b.ctypes.data for b in bufs), bufs, ctx, dctx,
+                      ctx.ctypes.data, dctx.ctypes.data)
             self._akern = kc
-        if kc[0] is None:
+        return None if kc[0] is None else kc
+
+    def _take_assignment(self, mj, bufs):
+        idx, s, X, rk = (b.copy() for b in bufs)
+        self._ring_of = rk
+        self._last_s = s
+        self._last_X = X[: mj * len(SAMPLE_T)]
+        return idx, s
+
+    def _report_assign(self, P, z, mj):
+        """:meth:`_assign` without a report: report and assignment in one compiled call
+        of the model library; None if that is not available."""
+        kc = self._fast_ctx()
+        if kc is None or not P.flags.c_contiguous or P.dtype != np.float64:
             return None
-        fn, _keep, k, M, eptrs, Tp, tlp, rptr, offp, bptr, bufs = kc
+        bptr, bufs, dctx = kc[9], kc[10], kc[12]
+        dctx[1] = self.tube_extra
+        out = self.model._numeric().report_assign(z, P, kc[13], kc[14], mj, self.ell - mj,
+                                                  bptr)
+        if out is None:
+            return None
+        ev, rc = out
+        if rc != 0:
+            return self._assign_py(P, mj, ev)
+        return self._take_assignment(mj, bufs)
+
+    def _assign_fast(self, P, mj, ev):
+        """:meth:`_assign` for a given report in the compiled kernel; None to fall back
+        to numpy."""
+        kc = self._fast_ctx()
+        if kc is None or not P.flags.c_contiguous or P.dtype != np.float64:
+            return None
+        fn, _keep, k, M, eptrs, Tp, tlp, rptr, offp, bptr, bufs = kc[:11]
         pm = np.ascontiguousarray(ev["pm"])
         phi = np.ascontiguousarray(ev["phi"])
-        if not P.flags.c_contiguous or P.dtype != np.float64:
-            return None
         nr = len(self.rings)
         rc = fn(mj, self.N, len(SAMPLE_T), Tp, tlp, self.ell - mj, self.L,
                 pm.ctypes.data, phi.ctypes.data, k, M, *eptrs, nr, *rptr, self.tube_extra,
                 P.ctypes.data, offp, *bptr)
         if rc != 0:
             return None
-        idx, s, X, rk = (b.copy() for b in bufs)
-        self._ring_of = rk
-        self._last_s = s
-        self._last_X = X[: mj * len(SAMPLE_T)]
-        return idx, s
+        return self._take_assignment(mj, bufs)
+
+    def _solve(self, z, P, mj):
+        """Equilibrium from ``z`` with parameters ``P``: ``(z, max |residual|, report at
+        (z, P), largest displacement (m) of a body sample since the assignment)``; one
+        compiled call on the fast path."""
+        if not self.reference:
+            lx = self._last_X
+            ptrs = getattr(self, "_solve_ptrs", None)
+            if ptrs is None or ptrs[0] is not lx:
+                if not (lx.flags.c_contiguous and lx.dtype == np.float64):
+                    lx = self._last_X = np.ascontiguousarray(lx, float)
+                ptrs = self._solve_ptrs = (lx, lx.ctypes.data,
+                                           self._ring_arrays()[5].ctypes.data)
+            out = self.model._numeric().solve_report(z, P, 1e-9, 80, mj, len(SAMPLE_T),
+                                                     ptrs[2], ptrs[1])
+            if out is not None:
+                return out
+        z, res = self.model.solve(z, P, reference=self.reference)
+        ev = self.model.evaluate(z, P, reference=self.reference)
+        Xn = self._samples(ev, mj)[0]
+        return z, res, ev, float(np.max(np.abs(Xn - self._last_X)))
 
     def _assign_py(self, P, mj, ev):
         """The numpy reference of :meth:`_assign`."""
@@ -378,10 +454,12 @@ class FtlSimulator:
         return idx, s
 
     def _warm(self, mj):
+        """Warm start (nz,): the last angles of the deployed body joints (chain order) and
+        the last tensions."""
         z = np.zeros(self.model.nz)
-        for i in range(mj):
-            b = mj - 1 - i
-            z[i] = self.z_by_body.get(b, 0.0)
+        if mj:
+            get = self.z_by_body.get
+            z[:mj] = [get(b, 0.0) for b in range(mj - 1, -1, -1)]
         z[self.N:] = self.T
         return z
 
@@ -397,20 +475,14 @@ class FtlSimulator:
         if self.wall_friction:
             P[self.sl["samp_F"]] = self._wall_friction_loads(P, mj)
         for it in range(3):
-            z, res = self.model.solve(z, P, reference=self.reference)
+            z, res, ev, moved = self._solve(z, P, mj)
             if self.wall_friction and it == 0:
                 # one fixed-point update of the lagged friction with the new contacts
-                ev = self.model.evaluate(z, P, reference=self.reference)
-                S = len(SAMPLE_T)
-                for i in range(mj):
-                    self.fn_by_body[mj - 1 - i] = ev["samp_f"].ravel()[i * S:(i + 1) * S]
-                    self.phi_by_body[mj - 1 - i] = float(ev["phi"][i, 0])
+                self._keep_contacts(ev, mj, copy=False)
                 P[self.sl["samp_F"]] = self._wall_friction_loads(P, mj)
-                z, res = self.model.solve(z, P, reference=self.reference)
+                z, res, ev, moved = self._solve(z, P, mj)
             # keep the assignment if no sample moved by more than 1 mm in the solve
-            ev = self.model.evaluate(z, P, reference=self.reference)
-            Xn = self._samples(ev, mj)[0]
-            if np.max(np.abs(Xn - self._last_X)) < 1e-3:
+            if moved < 1e-3:
                 self._ev_cache = (z, ev)
                 break
             P2 = P.copy()
@@ -427,47 +499,45 @@ class FtlSimulator:
         self.max_residual = max(self.max_residual, res)
         if res > 1e-6:
             self.unconverged += 1
-        for i in range(mj):
-            self.z_by_body[mj - 1 - i] = float(z[i])
+        zb = self.z_by_body
+        for i, qi in enumerate(z[:mj].tolist()):
+            zb[mj - 1 - i] = qi
         self.T = np.array(z[self.N:], float)
         self._record(kind, duration, P, z, mj, res)
 
     def _record(self, kind, duration, P, z, mj, res):
+        """Append the :class:`StateRecord` of the solved state (z, P) (see its fields)."""
         cache, self._ev_cache = self._ev_cache, None
         if cache is not None and cache[0] is z:
             ev = cache[1]
         else:
             ev = self.model.evaluate(z, P, reference=self.reference)
         if self.mode == "tdcr" or self.params.mu_wall > 0:
-            S0 = len(SAMPLE_T)
-            sf = ev["samp_f"].ravel()
-            for i in range(mj):
-                self.fn_by_body[mj - 1 - i] = sf[i * S0:(i + 1) * S0].copy()
-                self.phi_by_body[mj - 1 - i] = float(ev["phi"][i, 0])
+            # ev's arrays are its own (reports are fresh copies): views are safe to keep
+            self._keep_contacts(ev, mj, copy=False)
         nr = len(self.rings)
         N = self.spec.segment_count
         ring_force = np.zeros((nr, N))
         passing = np.zeros((nr, N), bool)
-        e = self.env.entry
-        stub_pole = np.array([e[0], e[1]]) + P[self.sl["s_first"]][0] * np.array(
-            [math.cos(e[2]), math.sin(e[2])])
+        stub_pole = self._stub_pole(P)
         if mj:
-            pts = np.vstack([stub_pole[None, :], ev["pp"][:mj]])
+            pts = np.empty((mj + 1, 2))
+            pts[0] = stub_pole
+            pts[1:] = ev["pp"][:mj]
             S = len(SAMPLE_T)
-            samp_f = ev["samp_f"].ravel()[: mj * S]
             # route arc length of the samples from the assignment the solve used (the body
             # moves laterally by < 1 mm in a solve)
             s_samp = self._last_s[: mj * S].reshape(mj, S)
-            rf = ev["ring_f"].ravel()[:mj]
+            samp = np.concatenate([ev["samp_f"].ravel()[: mj * S], ev["ring_f"].ravel()[:mj]])
+            rf = samp[mj * S:]
             if nr:
                 # body segment b = mj - 1 - i (head = 0): reverse the chain order
                 rs, rh = self._ring_arrays()[:2]
-                mine = self._ring_of[None, :mj] == np.arange(nr)[:, None]
-                ring_force[:, :mj] = np.where(mine, rf[None, :], 0.0)[:, ::-1]
-                passing[:, :mj] = ((s_samp[None, :, 0] - rh[:, None] <= rs[:, None])
-                                   & (rs[:, None] <= s_samp[None, :, -1] + rh[:, None])
-                                   )[:, ::-1]
-            samp = np.concatenate([samp_f, rf])
+                rsc, rhc = rs[:, None], rh[:, None]
+                mine = self._ring_of[mj - 1::-1] == np.arange(nr)[:, None]
+                ring_force[:, :mj] = np.where(mine, rf[::-1], 0.0)
+                passing[:, :mj] = ((s_samp[::-1, 0] - rhc <= rsc)
+                                   & (rsc <= s_samp[::-1, -1] + rhc))
             wall = float(samp.sum())
             peak = float(samp.max(initial=0.0))
             tip_s = float(s_samp[-1, -1])
@@ -481,8 +551,31 @@ class FtlSimulator:
             rects = self._rects(ev, mj, stub_pole, P)
         self.records.append(StateRecord(
             kind, self.cycle_index, self.ell, tip_s, phase, float(duration),
-            np.asarray(z[:mj], float).copy(), pts, ring_force, passing, wall, peak,
-            float(np.max(z[self.N:])) if mj else 0.0, float(res), rects))
+            z[:mj].astype(float), pts, ring_force, passing, wall, peak,
+            float(z[self.N:].max()) if mj else 0.0, float(res), rects))
+
+    def _keep_contacts(self, ev, mj, copy):
+        """Remember the sample contact forces (N) and headings (rad) of the deployed body
+        segments of report ``ev`` (body segment id b = mj - 1 - i) for the lagged wall
+        friction; ``copy``: own arrays (else views of ``ev``)."""
+        S = len(SAMPLE_T)
+        sf = ev["samp_f"].ravel()[: mj * S].reshape(mj, S)
+        if copy:
+            sf = sf.copy()
+        phi = ev["phi"][:mj, 0].tolist()
+        fn, ph = self.fn_by_body, self.phi_by_body
+        for i in range(mj):
+            fn[mj - 1 - i] = sf[i]
+            ph[mj - 1 - i] = phi[i]
+
+    def _stub_pole(self, P):
+        """Distal pole (2,) m of the entry stub for parameters ``P``."""
+        st = getattr(self, "_stub", None)
+        if st is None:
+            e = self.env.entry
+            st = self._stub = (np.array([e[0], e[1]]), np.array(
+                [math.cos(e[2]), math.sin(e[2])]), self.sl["s_first"].start)
+        return st[0] + P[st[2]] * st[1]
 
     def _rects(self, ev, mj, stub_pole, P):
         e = self.env.entry

@@ -27,15 +27,20 @@ COLUMNS = ("Tendon", "ES1", "ES2", "ES3", "ES4")
 PHASES = ("phase1", "phase2", "phase3")
 CHECKPOINTS = ("bottom", "middle", "top")
 
+#: A numeric cell missed by more than this factor costs as much as this factor.
+CELL_COST_CAP = 3.0
+
 #: Search bounds (SI) of the fitted parameters.
 BOUNDS = {
     "k_body": (2e-4, 0.2),
-    "k_jammed": (2e-3, 2.0),
+    "k_jammed": (2e-3, 20.0),
     "fjm_friction_per_rad": (1e-3, 20.0),
     "fjm_offset_friction": (1.0, 2e4),
     "steer_error": (1e-3, 0.2),
     "paper_rig_clearance": (1e-4, 0.015),
     "k_tendon": (5e3, 1e6),
+    "tendon_max_tension": (0.2, 10.0),
+    "jammed_lock_fraction": (1e-3, 0.98),
 }
 
 
@@ -91,7 +96,29 @@ def model_tables(params, scenario: Scenario) -> dict:
                         strategy=None if mode == "tdcr" else col, params=params,
                         record_rects=False)
         out[col] = pred.forces
+        out.setdefault(PEAK_KEY, {})[col] = pred.metrics["peak_wall_force_n"]
     return out
+
+
+#: Key of the per-column peak wall force (N) in :func:`model_tables`' result.
+PEAK_KEY = "_peak_wall_force_n"
+
+
+def trend_cost(tables: dict) -> float:
+    """Objective term of the paper's trend on the model's *peak* wall force (the
+    optimiser's objective): Fig. 4 caption, "significantly lower forces exerted by
+    FJM-assisted operations across all scenarios" -- every ES column's peak below the
+    tendon-only peak of the same scenario; an ES peak above it costs like a numeric
+    cell missed by the same factor."""
+    pk = tables.get(PEAK_KEY, {})
+    t = pk.get("Tendon", 0.0)
+    cost = 0.0
+    for col in COLUMNS[1:]:
+        v = pk.get(col)
+        if v is not None and t > 0 and v >= t:
+            x = min(math.log(v / t), math.log(CELL_COST_CAP))
+            cost += (x / math.log(1.25)) ** 2
+    return cost
 
 
 def compare(scenario: Scenario, tables: dict) -> list[dict]:
@@ -124,19 +151,31 @@ def cell_cost(row: dict) -> float:
     if isinstance(cell, dict):
         m = cell["mean_mN"]
         v = 0.0 if model is None else model
-        return (math.log((v + 2.0) / (m + 2.0)) / math.log(1.25)) ** 2
+        # a miss beyond a factor CELL_COST_CAP counts as that factor: the few cells the
+        # model cannot reach (docs/calibration.md) must not drown the others in the fit
+        x = min(abs(math.log((v + 2.0) / (m + 2.0))), math.log(CELL_COST_CAP))
+        return (x / math.log(1.25)) ** 2
     if cell == "NT":
         # a touch of 20 mN (about one standard deviation of Table II) counts like a
         # numeric cell missed by a factor 1.25
-        return 0.0 if not model else (model / 20.0) ** 2
+        return 0.0 if not model else min(model / 20.0, math.log(CELL_COST_CAP)
+                                         / math.log(1.25)) ** 2
     return 0.0
 
 
 def objective(params, scenarios) -> tuple[float, list]:
-    rows = []
+    """Sum of :func:`cell_cost` over the given cells plus :func:`trend_cost` per scenario;
+    the rows of :func:`compare` (peak wall forces in rows of column ``"peak"``)."""
+    rows, extra = [], 0.0
     for sc in scenarios:
-        rows += compare(sc, model_tables(params, sc))
-    return float(sum(cell_cost(r) for r in rows)), rows
+        tab = model_tables(params, sc)
+        rows += compare(sc, tab)
+        extra += trend_cost(tab)
+        for col, v in tab.get(PEAK_KEY, {}).items():
+            rows.append({"scenario": sc.name, "checkpoint": "peak", "phase": "all",
+                         "column": col, "paper": None, "model_mN": float(units.n_to_mn(v)),
+                         "within_sd": None, "ratio": None})
+    return float(sum(cell_cost(r) for r in rows) + extra), rows
 
 
 def _to_x(params, names):
@@ -283,6 +322,8 @@ def render_markdown(rows, params, cost, extra_lines=()) -> str:
               "| scenario | checkpoint | phase | column | paper | model | ok | ratio |",
               "|---|---|---|---|---|---|---|---|"]
     n_num = n_sd = n_15 = n_nt = n_nt_ok = 0
+    peaks = [r for r in rows if r["checkpoint"] == "peak"]
+    rows = [r for r in rows if r["checkpoint"] != "peak"]
     for r in rows:
         ratio = "" if r["ratio"] is None else f"{r['ratio']:.2f}"
         lines.append(f"| {r['scenario']} | {r['checkpoint']} | {r['phase'][-1]} | "
@@ -296,6 +337,18 @@ def render_markdown(rows, params, cost, extra_lines=()) -> str:
         elif r["paper"] == "NT":
             n_nt += 1
             n_nt_ok += bool(r["within_sd"])
+    if peaks:
+        lines += ["", "## Peak wall force (mN, the optimiser's objective)", "",
+                  "Fig. 4 caption: \"significantly lower forces exerted by FJM-assisted "
+                  "operations across all scenarios\"; the objective adds a cost for every ES "
+                  "column whose peak is not below the tendon-only peak (`trend_cost`).", "",
+                  "| scenario | " + " | ".join(COLUMNS) + " | FJM < tendon |",
+                  "|---|" + "---|" * (len(COLUMNS) + 1)]
+        for sc in dict.fromkeys(r["scenario"] for r in peaks):
+            v = {r["column"]: r["model_mN"] for r in peaks if r["scenario"] == sc}
+            ok = all(v[c] < v["Tendon"] for c in COLUMNS[1:])
+            lines.append(f"| {sc} | " + " | ".join(f"{v[c]:.0f}" for c in COLUMNS)
+                         + f" | {'yes' if ok else 'no'} |")
     lines += ["", "## Reading the fit", "",
               "- The objective is the sum over the given cells of (ln((model+2)/(paper+2)) / "
               "ln 1.25)^2 for numbers and (model / 20 mN)^2 for NT cells (M2: was 10 mN, "

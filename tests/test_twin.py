@@ -350,7 +350,7 @@ def test_tendon_only_fjms_ride_vented_as_in_the_mechanics_model(c_gentle):
     mech = sim.mech
     dep = sim.deployed_mask()
     assert dep.sum() == 3
-    assert np.allclose(sim.K[dep], mech.k_body + 4 * mech.k_jammed / mech.stiffness_ratio)
+    assert np.allclose(sim.K[dep], mech.k_body + 4 * mech.k_released)
     assert not any(f.jammed for f in sim.fjms) and all(f.inserted for f in sim.fjms)
     assert sim.steer_on and sim.T > 0.0          # the 10 deg head of cycle 3 is held
     pull = sim.tendon_pull

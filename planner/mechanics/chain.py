@@ -87,7 +87,7 @@ class Layout:
                 ("ring_t", n), ("ring_c", 2 * n), ("ring_n", 2 * n), ("ring_R", n),
                 ("ring_w", n),
  ("load_F", 2 * n), ("load_m", n),
-                ("weight", 2)]
+                ("weight", 2), ("Kt", n), ("Qt", n), ("dbt", n)]
 
     def slices(self) -> dict:
         out, i = {}, 0
@@ -172,6 +172,14 @@ class ChainModel:
         # joints
         K, Q = P["K"], P["Q"]
         E += 0.5 * ca.sum1(K * (q - Q) ** 2)
+        # jammed FJMs whose tip lies inside the joint's distal segment (rail tips): the
+        # same spring about their rest ``Qt`` beyond a dead band ``dbt`` (rad), the free
+        # tilt the FJM's play in its channel allows over the short overlap
+        Kt, Qt, dbt = P["Kt"], P["Qt"], P["dbt"]
+        for i in range(n):
+            x = q[i] - Qt[i]
+            E += 0.5 * Kt[i] * (smooth_pos(x - dbt[i], 1e-3) ** 2
+                                + smooth_pos(-x - dbt[i], 1e-3) ** 2)
         # rolling caps collide beyond the maximum bend (15 deg, Sec. II / V-B): stiff stop
         qmax = sp.bend_limit_max
         for i in range(n):

@@ -23,6 +23,7 @@ import numpy as np
 from .chain import SAMPLE_T, ChainModel, smooth_pos
 
 _GENTLE = math.radians(10.0)
+_SERVO_TOL = math.radians(1e-4)   # rad, head angle tolerance of the steering servo
 _MODEL_CACHE: dict = {}
 
 
@@ -186,10 +187,20 @@ class FtlSimulator:
         return mj, frac, frac + np.arange(mj)
 
     def _fjm_terms(self, u):
-        """Stiffness and stiffness-weighted rest of every FJM at chain joints u."""
+        """Stiffness and stiffness-weighted rest of every FJM at chain joints u (slots).
+
+        Returns ``(K, KQ, Kt, KQt, KDt)`` (each (len(u),)): N m/rad and N m of the FJMs
+        that span the joint's distal segment fully (and of every vented FJM), and of the
+        jammed rails whose tip lies inside it (overlap ``phi L``, ``0 < phi < 1``), with
+        their stiffness-weighted dead band ``KDt`` (N m; dead band = c/2 / (phi L) -
+        c/2 / L, c = ``fjm_channel_play``: the free tilt of the segment about a rail
+        that enters its channel by only ``phi L``, beyond the play of a full overlap,
+        docs/mechanics.md "jammed FJM")."""
         kj, kr = self.params.k_jammed, self.params.k_released
-        Ksum = np.zeros(len(u))
-        KQ = np.zeros(len(u))
+        n = len(u)
+        Ksum, KQ = np.zeros(n), np.zeros(n)
+        Kt, KQt, KDt = np.zeros(n), np.zeros(n), np.zeros(n)
+        half = 0.5 * float(self.params.fjm_channel_play)
         for f in self.fjms:
             depth = self.ell if f.index in self.riding else f.depth
             phi = np.minimum(np.maximum(depth - u, 0.0), 1.0)
@@ -198,11 +209,18 @@ class FtlSimulator:
                 nd = int(math.floor(depth + 1e-9))
                 ext[:nd] = f.rest[:nd]
                 rest = np.interp(u, np.arange(len(ext)), ext)
-                Ksum += phi * kj
-                KQ += phi * kj * rest
+                tip = (phi > 0.0) & (phi < 1.0 - 1e-9) & (half > 0.0)
+                full = ~tip
+                Ksum += np.where(full, phi * kj, 0.0)
+                KQ += np.where(full, phi * kj * rest, 0.0)
+                kt = np.where(tip, phi * kj, 0.0)
+                db = np.where(tip, half / np.maximum(phi * self.L, 1e-9) - half / self.L, 0.0)
+                Kt += kt
+                KQt += kt * rest
+                KDt += kt * db
             else:
                 Ksum += phi * kr
-        return Ksum, KQ
+        return Ksum, KQ, Kt, KQt, KDt
 
     def _params(self, q_guess):
         sl, P = self.sl, self.base_p.copy()
@@ -210,10 +228,17 @@ class FtlSimulator:
         mj, frac, u = self._joint_world()
         K = np.ones(n)
         Q = np.zeros(n)
-        Kf, KQ = self._fjm_terms(u)
+        Kf, KQ, Kt, KQt, KDt = self._fjm_terms(u)
         K[:mj] = self.params.k_body + Kf
         Q[:mj] = KQ / K[:mj]
         P[sl["K"]], P[sl["Q"]] = K, Q
+        # rail tips with their dead band (additive, M3)
+        Kt_, Qt_, Dt_ = np.zeros(n), np.zeros(n), np.zeros(n)
+        Kt_[:mj] = Kt
+        nz_ = Kt > 0
+        Qt_[:mj][nz_] = KQt[nz_] / Kt[nz_]
+        Dt_[:mj][nz_] = KDt[nz_] / Kt[nz_]
+        P[sl["Kt"]], P[sl["Qt"]], P[sl["dbt"]] = Kt_, Qt_, Dt_
         on = np.zeros(n)
         on[:mj] = 1.0
         P[sl["seg_on"]] = on
@@ -498,8 +523,20 @@ class FtlSimulator:
 
     # ------------------------------------------------------------------ friction loads
     def _friction_loads(self, sliders, direction):
-        """Dead loads (F (N,2), couple (N,)) of FJMs ``sliders`` (index list) sliding through
-        the joints they span, on the body (direction +1 forward/extension, -1 backward)."""
+        """Dead loads (F (N,2) at the joint contact points, couple (N,)) on the body of the
+        FJMs ``sliders`` (index list) sliding through the joints they span: direction +1 an
+        FJM pushed forward by its motor (extension), -1 the jammed rails retracted by their
+        motors while the body advances (docs/mechanics.md, "Friction of the FJMs").
+
+        Each FJM is a string through its channel: the friction ``m_i`` it meets at joint i
+        adds to its axial force proximally, ``S_{i-1} = S_i - direction m_i`` (tension > 0),
+        ``S = 0`` beyond its tip; on the body it acts at joint i with ``S_i u_i - S_{i-1}
+        u_{i-1}`` (u_i the heading of chain segment i, u_{-1} the entry): the friction along
+        the body plus the FJM's push on the channel at the bend (a compressed FJM pushes
+        outwards, a tensioned rail inwards).  The loads of one FJM sum to its axial force at
+        the entry (taken by the base) and put no moment on any joint except the couple of
+        the channel's lever ``y_f = rho cos(azimuth)``: a force pair inside the body (a
+        tendon in a tube) does not bend it."""
         mj, frac, u = self._joint_world()
         F = np.zeros((self.N, 2))
         mom = np.zeros(self.N)
@@ -509,30 +546,24 @@ class FtlSimulator:
         q = z[:mj]
         phi = self.env.entry[2] + np.cumsum(q)     # rolling caps add no rotation
         tdir = np.stack([np.cos(phi), np.sin(phi)], 1)
+        tprev = np.vstack([[math.cos(self.env.entry[2]), math.sin(self.env.entry[2])],
+                           tdir[:-1]])
         bend = np.abs(q)
-        gam = np.where(q >= 0, 0.0, math.pi)
         rho = self.spec.fjm_radial
         # one friction per joint passage for every FJM: the mean over the four channels
         # (side-independent, docs/mechanics.md "Friction of the FJMs")
         fric = fjm_friction_mean(self.spec, self.params, bend)
-        del gam
         for fi in sliders:
             f = self.fjms[fi - 1]
             depth = self.ell if fi in self.riding else f.depth
             span = np.minimum(np.maximum(depth - u, 0.0), 1.0)
             mag = span * fric
             y = rho * math.cos(f.azimuth)
-            F[:mj] += direction * mag[:, None] * tdir
+            # axial force (tension > 0) distal (S_i) and proximal (S_{i-1}) of each joint
+            s_dist = -direction * (np.cumsum(mag[::-1])[::-1] - mag)
+            s_prox = s_dist - direction * mag
+            F[:mj] += s_dist[:, None] * tdir - s_prox[:, None] * tprev
             mom[:mj] += -y * direction * mag
-            if direction > 0:
-                # the pushed (vented) FJM is compressed by the friction distal of each joint;
-                # at a bent joint it presses the channel towards the outside of the bend
-                # with P_j |q_j| (capstan), straightening the body (Sec. V-B: "added friction
-                # can result in greater deformation of the robot from its conserved shape")
-                comp = np.cumsum(mag[::-1])[::-1] - mag
-                phib = phi - 0.5 * q
-                nrm = np.stack([-np.sin(phib), np.cos(phib)], 1)
-                F[:mj] += (-np.sign(q) * comp * bend)[:, None] * nrm
         return F, mom
 
     # ------------------------------------------------------------------ the cycle
@@ -587,8 +618,12 @@ class FtlSimulator:
                         self.solve_state("extend", dist * self.L / steps / p.fjm_speed
                                          + (p.switch_time if s == 0 else 0.0))
                     self.loads = None
-                self._jam(f, ci)
+                # the jam freezes the shape the body has once the extension has stopped:
+                # the kinetic friction and the axial force it built are gone (the jammed
+                # FJMs spring back elastically), so the jam state is solved first and the
+                # FJM records that shape (docs/mechanics.md, "The cycle", step 6)
                 self.solve_state("jam", p.switch_time)
+                self._jam(f, ci)
         return self.records
 
     def _cycle_target(self, cyc, m0, k):
@@ -675,7 +710,56 @@ class FtlSimulator:
             self.T = np.zeros(2)
         self.tendon_held[:] = 0.0
         self.tendon_held[side] = 1.0
+        if kk and self.mode == "fjm":
+            self._servo_pull(side, cmd, kk)
         self.solve_state("steer", self.params.steer_time)
+
+    def _servo_pull(self, side, cmd, kk, tol=_SERVO_TOL, max_iter=12):
+        """Adjust the pull of tendon ``side`` so that the mean of the ``kk`` head joints
+        reaches ``cmd`` (rad) in equilibrium, the tension capped at
+        ``params.tendon_max_tension`` (docs/mechanics.md, "tendon drive").
+
+        Newton on the pull: the sensitivity of the equilibrium to the pull comes from the
+        model's Jacobian at the solution (implicit function theorem, one linear solve)."""
+        n = self.N
+        tmax = float(self.params.tendon_max_tension)
+        for _it in range(max_iter):
+            P, mj, _u = self._params(None)
+            z = self._warm(mj)
+            self._assign(P, z, mj)
+            z, _res = self.model.solve(z, P, reference=self.reference)
+            for i in range(mj):
+                self.z_by_body[mj - 1 - i] = float(z[i])
+            self.T = np.array(z[n:], float)
+            short = cmd - float(np.mean(z[mj - kk:mj]))
+            T = float(z[n + side])
+            over = T > tmax * (1 + 1e-3)
+            at_cap = T >= tmax * (1 - 1e-3)
+            if not over and (abs(short) < tol or (at_cap and short * np.sign(cmd) > 0)):
+                return
+            num = self.model._numeric()
+            _r, J = (num.resjac_vm if self.reference else num.resjac)(z, P)
+            rhs = np.zeros(self.model.nz)
+            # d(residual)/d(pull_side): only the drive equation, -kt sp'(stretch + pull)
+            rhs[n + side] = 1.0
+            try:
+                dz = np.linalg.solve(J, rhs)     # dz per unit of (kt sp') d pull
+            except np.linalg.LinAlgError:
+                return
+            dq = float(np.mean(dz[mj - kk:mj]))
+            dT = float(dz[n + side])
+            if abs(dq) < 1e-15:
+                return
+            step = short / dq                      # in units of kt sp' d pull (N)
+            if over or (dT * step > 0 and T + dT * step > tmax):
+                if abs(dT) < 1e-15:
+                    return
+                step = (tmax - T) / dT
+            kt = self.params.k_tendon
+            dpull = step / kt
+            if T <= 1e-9:
+                dpull = max(dpull, 0.0)
+            self.tendon_pull[side] += dpull
 
     def _jam(self, f, ci):
         mj, frac, u = self._joint_world()

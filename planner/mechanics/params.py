@@ -18,7 +18,8 @@ PARAMS_FORMAT = "jsnake-mechanics-params/1"
 
 #: Parameters ``jsnake calibrate`` fits (the uncertain ones, docs/mechanics.md).
 FITTED = ("k_body", "k_jammed", "fjm_friction_per_rad", "fjm_offset_friction",
-          "steer_error", "paper_rig_clearance", "k_tendon")
+          "steer_error", "paper_rig_clearance", "k_tendon", "tendon_max_tension",
+          "jammed_lock_fraction")
 
 
 @dataclass(frozen=True)
@@ -30,7 +31,15 @@ class MechanicsParams:
         membrane, slack tendons); rest shape straight.  Fitted.
     k_jammed : N m/rad, rotational stiffness one jammed FJM adds to each joint it spans
         (rest = the joint angle it was jammed at).  Fitted.
-    stiffness_ratio : jammed / released FJM stiffness (Sec. IV-A, "3400 %" -> 35).
+    stiffness_ratio : jammed / released bending stiffness of an FJM itself (Sec. IV-A,
+        "3400 %" -> 35).
+    jammed_lock_fraction : share of ``k_jammed`` that comes from the jammed FJM locking its
+        passage length between the channel outlets (eq. 1, Fig. 5 A: the lengths inside
+        the segments are fixed) -- a vented FJM slides freely in its channel, so it keeps
+        only ``(1 - jammed_lock_fraction) k_jammed / stiffness_ratio``.  Fitted.
+    fjm_channel_play : m, diametral play of an FJM in its channel (4.5 mm channel, 4 mm
+        FJM, Sec. II): a rail that enters a segment's channel by only ``l`` lets the
+        segment tilt freely by ``(c/2)/l - (c/2)/L`` more than a full overlap does.
     fjm_friction_base : N, sliding friction of one FJM through one straight joint passage.
     fjm_friction_per_rad : N/rad, growth of that friction with the joint bend. Fitted.
     fjm_offset_friction : N/m, friction per metre of FJM passage length (eq. 1) beyond
@@ -63,17 +72,20 @@ class MechanicsParams:
     """
 
     k_body: float = 0.0002
-    k_jammed: float = 0.3
+    k_jammed: float = 1.0
     stiffness_ratio: float = 35.0
+    jammed_lock_fraction: float = 0.3
+    fjm_channel_play: float = 0.0005
     fjm_friction_base: float = 0.0
     fjm_friction_per_rad: float = 0.001
     fjm_offset_friction: float = 510.0
     offset_smoothing: float = 2e-5
-    steer_error: float = 0.02
+    steer_error: float = 0.1
     tendon_coupling: float = 1.0
     paper_rig_clearance: float = 0.0085
     mu_wall: float = 0.3
     k_tendon: float = 2.4e5
+    tendon_max_tension: float = 3.0
     k_contact: float = 4000.0
     contact_smoothing: float = 5e-5
     segment_mass: float = 0.0025
@@ -89,8 +101,9 @@ class MechanicsParams:
 
     @property
     def k_released(self) -> float:
-        """N m/rad, stiffness of a released (vented) FJM per joint: k_jammed / ratio."""
-        return self.k_jammed / self.stiffness_ratio
+        """N m/rad, stiffness of a released (vented) FJM per joint: the FJM's own bending
+        share of ``k_jammed`` over the 3400 % ratio, ``(1 - lock) k_jammed / ratio``."""
+        return (1.0 - self.jammed_lock_fraction) * self.k_jammed / self.stiffness_ratio
 
     def with_values(self, **kw) -> MechanicsParams:
         return replace(self, **kw)

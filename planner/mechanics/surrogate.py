@@ -206,6 +206,10 @@ def casadi_force_terms(problem, signed_bends, mode: str = "fjm",
             "load_F": loadF, "load_m": ca.vertcat(*mom),
             "weight": ca.DM(base[sl["weight"]]),
         }
+        # slices the surrogate does not model (the simulator's rail-tip dead band, M3):
+        # zero, i.e. absent
+        for name, size in model.layout.sizes():
+            parts.setdefault(name, ca.DM.zeros(size))
         pvec = ca.vertcat(*[ca.MX(parts[name]) if not isinstance(parts[name], ca.MX)
                             else parts[name] for name, _size in model.layout.sizes()])
         rf = _rootfinder(model)

@@ -87,7 +87,7 @@ class Layout:
                 ("ring_t", n), ("ring_c", 2 * n), ("ring_n", 2 * n), ("ring_R", n),
                 ("ring_w", n),
  ("load_F", 2 * n), ("load_m", n),
-                ("weight", 2)]
+                ("weight", 2), ("Kt", n), ("Qt", n), ("dbt", n)]
 
     def slices(self) -> dict:
         out, i = {}, 0
@@ -172,6 +172,14 @@ class ChainModel:
         # joints
         K, Q = P["K"], P["Q"]
         E += 0.5 * ca.sum1(K * (q - Q) ** 2)
+        # jammed FJMs whose tip lies inside the joint's distal segment (rail tips): the
+        # same spring about their rest ``Qt`` beyond a dead band ``dbt`` (rad), the free
+        # tilt the FJM's play in its channel allows over the short overlap
+        Kt, Qt, dbt = P["Kt"], P["Qt"], P["dbt"]
+        for i in range(n):
+            x = q[i] - Qt[i]
+            E += 0.5 * Kt[i] * (smooth_pos(x - dbt[i], 1e-3) ** 2
+                                + smooth_pos(-x - dbt[i], 1e-3) ** 2)
         # rolling caps collide beyond the maximum bend (15 deg, Sec. II / V-B): stiff stop
         qmax = sp.bend_limit_max
         for i in range(n):
@@ -718,7 +726,32 @@ void jsnake_rasterise(int k, const double *rects, double ox, double oy, int ny, 
     for (int j = j0; j < j1; ++j) {
       double Y = ys[j] - y;
       unsigned char *row = grid + (long long)j * nx;
-      for (int i = i0; i < i1; ++i) {
+      /* the cells that can pass on this row: the X interval where 0 <= a <= ln and
+         |b| <= hw (a, b linear in X), widened by 2 cells against round-off; the exact
+         test below decides every cell in it, so the grid is the same */
+      double xlo = -1e300, xhi = 1e300;
+      if (fabs(c) > 1e-9) {
+        double t0 = (0.0 - Y * s) / c, t1 = (ln - Y * s) / c;
+        double a0 = t0 < t1 ? t0 : t1, a1 = t0 < t1 ? t1 : t0;
+        if (a0 > xlo) xlo = a0;
+        if (a1 < xhi) xhi = a1;
+      }
+      if (fabs(s) > 1e-9) {
+        double t0 = (Y * c - hw) / s, t1 = (Y * c + hw) / s;
+        double b0 = t0 < t1 ? t0 : t1, b1 = t0 < t1 ? t1 : t0;
+        if (b0 > xlo) xlo = b0;
+        if (b1 < xhi) xhi = b1;
+      }
+      int ia = i0, ib = i1;
+      if (xlo > -1e299) {
+        double f = (x + xlo - ox) / res - 2.0;
+        if (f > (double)ia) ia = f < (double)ib ? (int)f : ib;
+      }
+      if (xhi < 1e299) {
+        double f = (x + xhi - ox) / res + 3.0;
+        if (f < (double)ib) ib = f > (double)ia ? (int)f : ia;
+      }
+      for (int i = ia; i < ib; ++i) {
         double X = xs[i] - x;
         double a = X * c + Y * s;
         double b = (-X) * s + Y * c;

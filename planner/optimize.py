@@ -695,6 +695,16 @@ class CheckpointedSimulation:
 
         class _Snapshotting(FtlSimulator):
             snaps = None
+            #: a resumed copy skips run()'s initial "start" state: re-solving the
+            #: checkpoint's contact state can land on another equilibrium (measured after
+            #: M3: a 3131 mN release state where the full run has 0)
+            skip_start = False
+
+            def solve_state(self, kind, duration):
+                if self.skip_start and kind == "start":
+                    self.skip_start = False
+                    return None
+                return super().solve_state(kind, duration)
 
             @property
             def cycle_index(self):
@@ -742,9 +752,9 @@ class CheckpointedSimulation:
         sim.cycles = list(cycles[c:])
         sim.path = np.asarray(signed, float)
         sim.records = []
+        sim.skip_start = True        # the checkpoint's state is solved already
         recs = sim.run()
-        # run() starts with a re-solve of the checkpoint's state ("start"): drop it
-        return self.records[:n_before] + recs[1:]
+        return self.records[:n_before] + recs
 
 
 class SimulatedForceModel(MechanicsForceModel):
@@ -1387,10 +1397,59 @@ class ChainNLP:
         out = out * scale[:, None]
         return out[:, 0] if dim == 2 else out
 
+    #: solves whose result failed the exact clearance check and were re-solved with the
+    #: sampled clearance raised by the deficit (see :meth:`solve`)
+    repairs = 0
+
     def solve(self, partition, strategy: str = "ES1", warm_bends=None, *, x0=None,
               max_reassign: int = 4, max_outer: int | None = None,
-              trust: float = math.radians(1.0),
-              fparams=None) -> SolveRecord:
+              trust: float = math.radians(1.0), fparams=None) -> SolveRecord:
+        """:meth:`_solve`, then the exact check (:func:`verify_plan`) of a successful
+        result: the NLP samples 3 points per segment, and where the wall bends between
+        them (measured: spiral_sharp, (2, 4, 4, 2), segment 11 at 0.413 mm against a
+        0.5 mm margin, between its proximal pole and the 1/3 sample) the result is
+        re-solved once with the sampled clearance raised by the deficit + 0.02 mm; if
+        that fails too, the record is returned unsuccessful (status
+        "verification_failed", the check's violations) -- a successful solve is always
+        exactly feasible."""
+        rec = self._solve(partition, strategy, warm_bends, x0=x0, max_reassign=max_reassign,
+                          max_outer=max_outer, trust=trust, fparams=fparams)
+        if not rec.success:
+            return rec
+        chk = verify_plan(self.problem, self.project(self.bends_of(rec.x), rec.partition))
+        if not chk["violations"]:
+            return rec
+        deficit = self.problem.margin - chk["min_clearance_m"]
+        if deficit > 0:
+            fm = self.force_model
+            fp = fparams
+            if fp is None and fm.sequential:
+                fp = fm.screening_values(self.project(self.bends_of(rec.x), rec.partition),
+                                         rec.partition, strategy)
+            old = self.regions.clr
+            self.regions.clr = old + deficit + 2e-5
+            try:
+                rep = self._solve(partition, strategy, x0=rec.x, max_reassign=max_reassign,
+                                  max_outer=1, trust=trust, fparams=fp)
+            finally:
+                self.regions.clr = old
+            if rep.success:
+                chk2 = verify_plan(self.problem,
+                                   self.project(self.bends_of(rep.x), rep.partition))
+                if not chk2["violations"]:
+                    self.repairs += 1
+                    return dataclasses.replace(
+                        rep, iterations=rec.iterations + rep.iterations,
+                        solve_time_s=rec.solve_time_s + rep.solve_time_s,
+                        trials=rec.trials + rep.trials)
+                chk = chk2
+        return dataclasses.replace(rec, success=False, status="verification_failed",
+                                   violations=list(chk["violations"]))
+
+    def _solve(self, partition, strategy: str = "ES1", warm_bends=None, *, x0=None,
+               max_reassign: int = 4, max_outer: int | None = None,
+               trust: float = math.radians(1.0),
+               fparams=None) -> SolveRecord:
         """Solve for one partition and strategy.
 
         ``warm_bends`` (per-slot bends) or ``x0`` (a previous primal vector) is the

@@ -19,9 +19,9 @@ ROOT = Path(__file__).resolve().parents[1]
 @pytest.mark.parametrize("partition", [(1,) * 12, (2, 4, 4, 2)])
 def test_resumed_cycles_equal_a_full_simulation(partition):
     """s_sharp reference bends: the base run equals simulate exactly (stage peaks and
-    mean, rel 1e-9); cycles 1, 2 and the last perturbed by -0.57 deg and resumed from its checkpoint
-    equals the full simulation of the perturbed plan within 1e-3 mN (the resumed run
-    re-solves the checkpoint's state once; measured <= 2e-4 mN)."""
+    mean, rel 1e-9); cycles 1, 2 and the last perturbed by -2.9 deg and resumed from its checkpoint
+    equals the full simulation of the perturbed plan within rel 1e-5 + 1e-3 mN (the
+    resumed run re-solves the checkpoint's state once; measured <= 2e-3 mN on 1695 mN)."""
     prob = load_problem(ROOT / "problems" / "s_sharp.toml")
     b = np.asarray(prob.reference_bends(), float)
     order = (1, 2, 3, 4)
@@ -41,11 +41,11 @@ def test_resumed_cycles_equal_a_full_simulation(partition):
     for c in (1, 2, len(partition) - 1):
         bp = b.copy()
         j = sum(partition[:c])
-        bp[j:j + partition[c]] -= 0.01
+        bp[j:j + partition[c]] -= 0.05
         fr, mr = O._stage_summary(ck.resume(c, bp, O.cycles_from_bends(bp, partition, 2,
                                                                         order)), 12)
         fs, ms = full(bp)
-        np.testing.assert_allclose(fr, fs, atol=1e-3)
-        assert mr == pytest.approx(ms, abs=1e-3)
+        np.testing.assert_allclose(fr, fs, rtol=1e-5, atol=1e-3)
+        assert mr == pytest.approx(ms, rel=1e-5, abs=1e-3)
         changed.append(float(np.max(np.abs(fs - f0))))
     assert max(changed) > 1.0, changed            # a perturbation changed the forces

@@ -44,15 +44,17 @@ Formulation
   per cycle, 0.5 deg) with a proximal term and a trust region on every bend, and
   :meth:`ChainNLP.solve` re-linearises at each accepted step; a step is accepted only
   if the *simulated* merit decreases.  The geometry stays exact CasADi.  Measured
-  (``jsnake bench plan``, "Force-model agreement"): the linearisation is within
-  x1.5 of the simulation for 0.5 deg steps on every 2D channel (0.68-1.21), while at
-  1-3 deg a step can press the body into a ring and the simulated force jumps up to
-  100x (the trust region rejects such steps); the CasADi force core
-  (:class:`MechanicsForceModel`, ``--force-model core``: one equilibrium per stage with
-  every FJM jammed at the planned bends) predicted 0-11 % of the simulated peak and
-  ranked partitions differently, because the simulated force is carried by states it
-  does not model (advance sub-steps along the interpolated rails, the steer's
-  under-bend, the extension friction).  Cost: one simulation (~0.1 s for 12 slots) per
+  (``jsnake bench plan``, "Force-model agreement", mechanics model M3): for 0.5 deg
+  steps the linearisation is within x1.25 of the simulation on c_gentle, c_sharp,
+  s_sharp and spiral_sharp (0.87-1.21) but not on s_gentle (1.2-9.3: its simulated
+  peak is non-smooth there), and at 1-3 deg a step can press the body into a ring
+  and the simulated force jumps up to 25x (the trust region rejects such steps);
+  the CasADi force core (:class:`MechanicsForceModel`, ``--force-model core``: one
+  equilibrium per stage with every FJM jammed at the planned bends) predicts a
+  median 11-131 % of the simulated peak (0-449 % point to point) and ranks the
+  partitions with Spearman -0.90..0.87, because the simulated force is carried by
+  states it does not model (advance sub-steps along the interpolated rails, the
+  steer's under-bend, the extension friction).  Cost: one simulation (~0.1 s for 12 slots) per
   cycle and linearisation; 40-70 simulations per optimisation.
   3D problems (the mechanics model is planar) use :class:`ClearanceForceModel`,
   a smooth wall-proximity stand-in, and say so in the plan.
@@ -64,10 +66,11 @@ Formulation
   there) and scored by its simulation; the best one is refined
   (``SimulatedForceModel.refine_top``).  Two starts are explored this way, the search
   path and the designed centre line (when it is a valid plan), and the better result
-  is kept: the simulated force is rugged (a 0.75 deg step can raise it 30x), so the
-  local optimum depends on the start (s_sharp: 320 mN from the search path, 194 mN
-  from the centre line).  Finite differences re-simulate only the cycles from the
-  perturbed one on (:class:`CheckpointedSimulation`).
+  is kept: the simulated force is rugged (a 1-3 deg step can raise it 25x), so the
+  local optimum depends on the start (s_sharp, mechanics model before M3: 320 mN
+  from the search path, 194 mN from the centre line).  Finite differences
+  re-simulate only the cycles from the perturbed one on
+  (:class:`CheckpointedSimulation`).
   ``partitions="exhaustive"`` enumerates every composition.  Measured on S-sharp
   under the CasADi core (session 1, ``bench/plan.md`` history): the DP alone (3
   candidates) is far from the exhaustive optimum (1490 candidates); the local

@@ -34,8 +34,8 @@ def test_nlp_objective_is_the_simulated_peak_of_the_returned_plan():
 def test_linear_model_tracks_the_simulation_for_small_steps():
     """s_sharp about the reference bends, 0.5 deg random steps (seed 0): the NLP's
     linearised simulation peak is within a factor 1.5 of the simulated peak (measured
-    0.96-1.00); the CasADi force core is not (it is reported, not asserted: bench/plan.md
-    'Force-model agreement')."""
+    1.00 under the mechanics model M3); the CasADi force core is not (reported, not
+    asserted: bench/plan.md 'Force-model agreement')."""
     prob = load_problem(ROOT / "problems" / "s_sharp.toml")
     a = O.model_agreement(prob, steps_deg=(0.5,), n_dirs=3, partitions=[])
     r = np.asarray(a["lin_ratio"])

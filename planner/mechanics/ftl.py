@@ -202,6 +202,44 @@ class FtlSimulator:
         return mj, frac, frac + np.arange(mj)
 
     def _fjm_terms(self, u):
+        """:meth:`_fjm_terms_loop` (the definition; the reference path uses it) computed
+        for all FJMs at once (:meth:`_fjm_terms_vec`, the fast path: the same products
+        and sums in the same order; speed, issue 4)."""
+        if self.reference:
+            return self._fjm_terms_loop(u)
+        return self._fjm_terms_vec(u)
+
+    def _fjm_terms_vec(self, u):
+        """:meth:`_fjm_terms_loop` on (n_fjm, len(u)) arrays: every expression of the loop
+        evaluated row-wise, the rows summed in FJM order (a released FJM's row adds exact
+        zeros to the jammed-only sums).  Keep in step with the loop version:
+        tests/test_mechanics_numerics.py compares the two."""
+        kj, kr = self.params.k_jammed, self.params.k_released
+        n = len(u)
+        half = 0.5 * float(self.params.fjm_channel_play)
+        fj = self.fjms
+        depth = np.array([self.ell if f.index in self.riding else f.depth for f in fj],
+                         float)
+        jam = np.array([f.jammed for f in fj], bool)[:, None]
+        phi = np.minimum(np.maximum(depth[:, None] - u[None, :], 0.0), 1.0)
+        rest = np.zeros((len(fj), n))
+        for i, f in enumerate(fj):
+            if f.jammed:
+                ext = np.zeros(self.n_path + 2)
+                nd = int(math.floor(float(depth[i]) + 1e-9))
+                ext[:nd] = f.rest[:nd]
+                rest[i] = np.interp(u, np.arange(len(ext)), ext)
+        tip = (phi > 0.0) & (phi < 1.0 - 1e-9) & (half > 0.0) & jam
+        full = jam & ~tip
+        pkj = phi * kj
+        kt = np.where(tip, pkj, 0.0)
+        db = np.where(tip, half / np.maximum(phi * self.L, 1e-9) - half / self.L, 0.0)
+        rows = np.stack([np.where(full, pkj, np.where(jam, 0.0, phi * kr)),
+                         np.where(full, pkj * rest, 0.0), kt, kt * rest, kt * db])
+        Ksum, KQ, Kt, KQt, KDt = np.add.reduce(rows, axis=1)
+        return Ksum, KQ, Kt, KQt, KDt
+
+    def _fjm_terms_loop(self, u):
         """Stiffness and stiffness-weighted rest of every FJM at chain joints u (slots).
 
         Returns ``(K, KQ, Kt, KQt, KDt)`` (each (len(u),)): N m/rad and N m of the FJMs

@@ -207,7 +207,15 @@ class FtlSimulator:
         and sums in the same order; speed, issue 4)."""
         if self.reference:
             return self._fjm_terms_loop(u)
-        return self._fjm_terms_vec(u)
+        # the same FJM state as the last call (the servo's re-solves, slack after jam,
+        # steer after advance): the same arrays (copies)
+        key = (self.ell, np.asarray(u, float).tobytes(), tuple(
+            (f.jammed, f.depth, f.index in self.riding, f.rest.tobytes())
+            for f in self.fjms))
+        memo = getattr(self, "_fjm_memo", None)
+        if memo is None or memo[0] != key:
+            memo = self._fjm_memo = (key, self._fjm_terms_vec(u))
+        return tuple(a.copy() for a in memo[1])
 
     def _fjm_terms_vec(self, u):
         """:meth:`_fjm_terms_loop` on (n_fjm, len(u)) arrays: every expression of the loop

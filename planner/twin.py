@@ -180,6 +180,9 @@ class TwinSettings:
         force at rest).  False only to test the instability checks.
     guide_clearance : radial clearance of the straight guide behind the entry, m.
     lock_stiffness : N m/rad added to the joints still behind the entry (the rigid stub).
+        20: with the former 0.3 the joint at the entry bent 1.6 deg under the deployed
+        body's load, and its deployment jumped the held tendon's stretch by 0.18 mm.
+    wall_thickness : 5 mm (was 2 mm: a body kicked into the wall went through it).
     nose_corner : corner radius of the head's front, as a fraction of the body radius
         (0.05-0.99).  0.6 (4.5 mm): the quasi-static model's rings only push a body
         sample sideways (no axial face), and with the fitted 8.5 mm rig clearance the

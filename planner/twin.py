@@ -162,7 +162,8 @@ class TwinSettings:
     filter_window : centred moving-average window of the ring forces, s.
     sample_every : record every k-th step.
     wall_spacing : maximum chord length of the wall boxes, m.
-    wall_thickness : thickness of the wall boxes, m.
+    wall_thickness : thickness of the wall boxes, m (5 mm; 2 mm let a body kicked
+        into a wall go through it).
     armature : added rotational inertia of every hinge, kg m^2.
     segment_mass : kg (mass scaling: quasi-static results do not depend on it).
     damping_ratio : joint damping as a fraction of critical (per current stiffness).
@@ -182,7 +183,6 @@ class TwinSettings:
     lock_stiffness : N m/rad added to the joints still behind the entry (the rigid stub).
         20: with the former 0.3 the joint at the entry bent 1.6 deg under the deployed
         body's load, and its deployment jumped the held tendon's stretch by 0.18 mm.
-    wall_thickness : 5 mm (was 2 mm: a body kicked into the wall went through it).
     nose_corner : corner radius of the head's front, as a fraction of the body radius
         (0.05-0.99).  0.6 (4.5 mm): the quasi-static model's rings only push a body
         sample sideways (no axial face), and with the fitted 8.5 mm rig clearance the

@@ -173,6 +173,13 @@ class TwinSettings:
         base is reported, not hidden).
     tendon_max : N, a tension at or above this is reported (``tendon_saturated``); the
         tendon itself is a constraint of stiffness ``k_tendon`` and is not capped.
+    jam_ramp_time : s, a jamming FJM stiffens from k_released to k_jammed over this
+        simulated time (an instant switch under the held tendon rang: 65 N).
+    steer_servo, servo_gain : FJM mode: after the eq. (1) pull the tendon motor servos
+        the pull until the head joints' mean reaches the command (tension capped at
+        the model's ``tendon_max_tension``), as the quasi-static model's M3 drive;
+        the steer then takes 2 x ``steer_time`` (35 % ramp, 65 % servo, corrections
+        every 25 ms); gain per correction, scaled by the head's eq. (1) arm.
     wall_friction_always : wall/ring Coulomb friction in every step (default: only while
         the base advances, as in the quasi-static model).
     implicit_springs : add ``k * timestep`` to the damping of every joint spring and
@@ -221,6 +228,9 @@ class TwinSettings:
     base_kp: float = 2.0e4
     base_force: float = 20.0
     tendon_max: float = 50.0
+    jam_ramp_time: float = 0.1
+    steer_servo: bool = True
+    servo_gain: float = 0.5
     wall_friction_always: bool = False
     implicit_springs: bool = True
     guide_clearance: float = 5.0e-5
@@ -584,6 +594,7 @@ class _Fjm:
     ext: float = 0.0
     jammed: bool = False
     inserted: bool = True
+    set: float = 1.0
     rail_v: np.ndarray = field(default_factory=lambda: np.zeros(0))
     rail_q: np.ndarray = field(default_factory=lambda: np.zeros(0))
 
@@ -752,8 +763,9 @@ class TwinSim:
             w = np.clip(v, 0.0, 1.0)
             if f.jammed and f.rail_v.size:
                 rest = np.interp(v, f.rail_v, f.rail_q, left=0.0)
-                K += w * mech.k_jammed
-                Kq += w * mech.k_jammed * rest
+                a = float(f.set)                  # 0 -> 1 while the vacuum builds up
+                K += w * (a * mech.k_jammed + (1.0 - a) * mech.k_released)
+                Kq += w * a * mech.k_jammed * rest
             else:
                 K += w * mech.k_released
         # joints behind the entry belong to the rigid, guided stub (as in the
@@ -794,7 +806,11 @@ class TwinSim:
     def _passage(self, q) -> np.ndarray:
         """In-plane passage length (m) of the active tendon at joint bends q (eq. 1)."""
         r, a = self.spec.cap_radius, self.spec.tendon_polar
-        return 2 * r * (1 - np.cos(a - self.sigma * np.asarray(q, float) / 2))
+        # past q = 2 alpha (15 deg) the outlets touch: the length stays at its minimum,
+        # consistent with the zero moment arm there (the plain formula would grow again
+        # and stretch the tendon through joints it can no longer pull: it rang to 66 N)
+        return 2 * r * (1 - np.cos(np.maximum(a - self.sigma * np.asarray(q, float) / 2,
+                                              0.0)))
 
     def _tendon_update(self) -> None:
         """Set the held tendon's constraint for the coming step (the quasi-static model's
@@ -1046,8 +1062,17 @@ class TwinSim:
             qq = np.concatenate([[0.0], qq])
         f.rail_v, f.rail_q = vv, qq
         f.jammed = True
+        f.set = 0.0
+        n = self._nsteps(self.st.jam_ramp_time)
+
+        def on_step(k):               # the FJM stiffens gradually (the syringe's ~2 s)
+            if k % 4 == 0 or k == n - 1:
+                f.set = min(1.0, (k + 1) / n)
+                self.update_springs()
+
+        self._run("jam", n * self.m.opt.timestep, self.mech.switch_time, on_step)
+        f.set = 1.0
         self.update_springs()
-        self._run("jam", self.st.switch_time, self.mech.switch_time)
         self.settle()
 
     def advance(self, slots: int, rails=()) -> None:
@@ -1151,14 +1176,42 @@ class TwinSim:
         start = self.tendon_pull if (self.steer_on and self.T > 0.0) else pull_taut
         self.steer_on = True
         self.update_springs()
-        n = self._nsteps(self.st.steer_time)
-        n_ramp = max(1, int(0.7 * n))
+        servo = self.mode == "fjm" and self.st.steer_servo
+        n = self._nsteps(self.st.steer_time * (2.0 if servo else 1.0))
+        n_ramp = max(1, int((0.35 if servo else 0.7) * n))
+        kk = max(1, min(self.steer_k, int(self.deployed_mask().sum())))
+        tmax = float(getattr(self.mech, "tendon_max_tension", math.inf))
+        r, alpha = self.spec.cap_radius, self.spec.tendon_polar
+
+        hold = {"capped": False}
 
         def on_step(i):
-            self.tendon_pull = start + (pull_end - start) * min(1.0, (i + 1) / n_ramp)
+            if i < n_ramp:
+                if servo and (hold["capped"] or self.T > tmax):
+                    hold["capped"] = True         # the cap stops the motor's ramp
+                    return
+                self.tendon_pull = start + (pull_end - start) * (i + 1) / n_ramp
+                return
+            if not servo or (i - n_ramp) % 25:
+                return
+            # FJM mode (the quasi-static model's M3 drive, docs/mechanics.md "tendon
+            # drive"): every 25 ms the motor corrects the pull until the head joints' mean
+            # reaches the command, the tension capped at tendon_max_tension: a sampled
+            # servo (the body settles in between), its gain scaled by the head's eq. (1)
+            # arm so that it stays stable near 15 deg, where the arm vanishes
+            qh = float(np.mean(self.joint_angles()[:kk]))
+            short = sigma * (target - qh)                      # > 0: bend further
+            if self.T > tmax:
+                self.tendon_pull -= 0.5 * (self.T - tmax) / float(self.mech.k_tendon)
+            elif self.T >= tmax * (1 - 1e-3) and short > 0:
+                return
+            else:
+                arm = max(r * math.sin(alpha - 0.5 * sigma * qh), 1e-4)
+                self.tendon_pull += self.st.servo_gain * arm * short
 
-        self._run("steer", self.st.steer_time, self.mech.steer_time, on_step)
-        self.tendon_pull = pull_end
+        self._run("steer", n * self.m.opt.timestep, self.mech.steer_time, on_step)
+        if not servo:
+            self.tendon_pull = pull_end
         self.settle()
 
     def slack(self) -> None:

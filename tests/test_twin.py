@@ -271,7 +271,8 @@ def test_sharp_steer_balances_the_eq1_tendon_arm_regression(s_sharp):
     the head's bend is the analytic equilibrium of the length-controlled tendon
     (T = k_tendon sp(sum c (l(q) - l(0)) + pull)) and every deployed joint balances
     K_i (Q_i - q_i) + c T r sin(alpha - q_i / 2) = 0 (no wall touches them in cycle 3)."""
-    sim = twin.make_sim(s_sharp)
+    # the plain eq. (1) length (no servo on the head angle: that is checked below)
+    sim = twin.make_sim(s_sharp, settings=twin.TwinSettings(steer_servo=False))
     cyc = twin.default_cycles(s_sharp.reference_bends())
     twin.run_cycles(sim, cyc[:2], "fjm")
     sim.release(0)
@@ -389,3 +390,26 @@ def test_s_sharp_tendon_only_replay_neither_stalls_nor_saturates_regression(s_sh
     assert res.diagnostics["max_penetration_mm"] < 1.0
     assert res.metrics["peak_ring_force_n"] < 5.0
     assert res.forces_mn()["middle"]["phase2"] > 0.0      # it does press the middle ring
+
+
+def test_fjm_steer_servo_reaches_the_command_under_the_tension_cap(c_gentle):
+    """The quasi-static model's M3 drive (docs/mechanics.md "tendon drive"): in FJM mode
+    the motor corrects the eq. (1) pull until the head reaches (1 - e) x the command,
+    the tension capped at tendon_max_tension.  C-Gentle cycle 3 (10 deg, reachable):
+    the twin's head ends within 0.2 deg of the command with the tension below the cap
+    (the plain eq. (1) pull leaves it short: the jammed rails absorb part of it)."""
+    cyc = twin.default_cycles(c_gentle.reference_bends())
+    heads = {}
+    for servo in (True, False):
+        sim = twin.make_sim(c_gentle, settings=twin.TwinSettings(steer_servo=servo))
+        twin.run_cycles(sim, cyc[:2], "fjm")
+        sim.release(0)
+        sim.advance(1, rails=[1, 2, 3])
+        sim.steer(cyc[2].bend, 1)
+        heads[servo] = float(sim.joint_angles()[0])
+        e = float(sim.mech.steer_error)
+        if servo:
+            assert sim.T <= 1.01 * sim.mech.tendon_max_tension
+    cmd = (1.0 - e) * cyc[2].bend
+    assert math.degrees(abs(heads[True] - cmd)) < 0.2
+    assert abs(heads[False] - cmd) > abs(heads[True] - cmd)

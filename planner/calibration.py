@@ -72,6 +72,13 @@ class Scenario:
     bends: np.ndarray
     directions: np.ndarray
     cells: dict
+    problems_dir: object = None
+
+
+#: Channels of Sec. V-A's shape-conservation test (Fig. 3 D: C, S, spiral) and the range
+#: of lambda_FTL after 4 segments the paper measured on them.
+LAMBDA_CHANNELS = ("c_gentle.toml", "s_sharp.toml", "spiral_sharp.toml")
+LAMBDA_RANGE = (0.09, 0.2)
 
 
 def load_scenarios(problems_dir=None) -> list[Scenario]:
@@ -82,7 +89,7 @@ def load_scenarios(problems_dir=None) -> list[Scenario]:
         prob = load_problem(resolve_problem(sc["problem"], problems_dir))
         sb = np.asarray(prob.reference_bends(), float).ravel()
         out.append(Scenario(name, prob, np.abs(sb), np.where(sb >= 0, 0.0, math.pi),
-                            sc["cells"]))
+                            sc["cells"], problems_dir))
     return out
 
 
@@ -163,10 +170,43 @@ def cell_cost(row: dict) -> float:
     return 0.0
 
 
+def lambda_values(params, problems_dir=None) -> dict:
+    """{channel name: lambda_FTL after 4 segments} of the model (FJM mode, ES1)."""
+    from .mechanics import simulate
+    from .problem import load_problem
+    out = {}
+    for name in LAMBDA_CHANNELS:
+        try:
+            prob = load_problem(resolve_problem(f"problems/{name}", problems_dir))
+        except BadInputError:
+            continue
+        sb = np.asarray(prob.reference_bends(), float)
+        b, d = np.abs(sb), np.where(sb >= 0, 0.0, math.pi)
+        out[prob.name] = simulate(prob, b, d, params=params).metrics["lambda_ftl"]
+    return out
+
+
+def lambda_cost(lams: dict) -> float:
+    """Objective term of Sec. V-A: lambda_FTL "ranges from 0.09 to 0.2 after 4 segments
+    extension" on the C, S and spiral channels; a value outside costs (distance / 0.02)^2
+    (0.02 outside counts like a numeric cell missed by a factor 1.25)."""
+    lo, hi = LAMBDA_RANGE
+    return float(sum((max(v - hi, lo - v, 0.0) / 0.02) ** 2 for v in lams.values()
+                     if math.isfinite(v)))
+
+
 def objective(params, scenarios) -> tuple[float, list]:
-    """Sum of :func:`cell_cost` over the given cells plus :func:`trend_cost` per scenario;
-    the rows of :func:`compare` (peak wall forces in rows of column ``"peak"``)."""
+    """Sum of :func:`cell_cost` over the given cells, :func:`trend_cost` per scenario and
+    :func:`lambda_cost`; the rows of :func:`compare` (peak wall forces in rows of
+    checkpoint ``"peak"``, lambda_FTL in rows of checkpoint ``"lambda"``)."""
     rows, extra = [], 0.0
+    if scenarios:
+        lams = lambda_values(params, scenarios[0].problems_dir)
+        extra += lambda_cost(lams)
+        for nm, v in lams.items():
+            rows.append({"scenario": nm, "checkpoint": "lambda", "phase": "all",
+                         "column": "ES1", "paper": None, "model_mN": float(v),
+                         "within_sd": None, "ratio": None})
     for sc in scenarios:
         tab = model_tables(params, sc)
         rows += compare(sc, tab)
@@ -239,6 +279,8 @@ def trend_report(rows) -> list[str]:
     """Markdown lines: the paper's trends checked on the model's cells (Sec. V-B)."""
     by = {}
     for r in rows:
+        if r["checkpoint"] in ("peak", "lambda"):
+            continue
         by.setdefault((r["scenario"], r["checkpoint"], r["phase"]), {})[r["column"]] = r
     lines = ["", "## Trends (Sec. V-B)", "",
              "| scenario | checkpoint | phase | paper: FJM < tendon | model tendon | model "
@@ -267,7 +309,8 @@ def lambda_report(params, problems_dir=None) -> list[str]:
     from .problem import load_problem
     ideal = params.with_values(k_jammed=50.0, k_body=1e-4, steer_error=0.0,
                                fjm_friction_per_rad=0.0, fjm_offset_friction=0.0,
-                               k_tendon=1e9, mu_wall=0.0)
+                               k_tendon=1e9, mu_wall=0.0, jammed_lock_fraction=0.98,
+                               tendon_max_tension=1e3, fjm_channel_play=0.0)
     lines = ["", "## Shape conservation: lambda_FTL after 4 segments (Sec. V-A, Fig. 3 D)", "",
              "| channel | model | ideal FTL body | paper range |", "|---|---|---|---|"]
     for name in ("c_gentle.toml", "s_sharp.toml", "spiral_sharp.toml"):
@@ -280,13 +323,16 @@ def lambda_report(params, problems_dir=None) -> list[str]:
         lam = simulate(prob, b, d, params=params).metrics["lambda_ftl"]
         lam0 = simulate(prob, b, d, params=ideal).metrics["lambda_ftl"]
         lines.append(f"| {prob.name} | {lam:.3f} | {lam0:.3f} | 0.09-0.2 |")
-    lines += ["", "The ideal column is a body that keeps its jammed shape exactly and is steered "
-              "without error: its lambda_FTL is not zero because each new head advances "
-              "straight before it is steered (Fig. 1 A2, steps 2-3) and the rigid 15 mm "
-              "segments' corners sweep the bends; the model adds its compliance on top.  The "
-              "spiral's last joints bend 12-15 deg, so its straight-advance wedges (and "
-              "lambda_FTL) are larger than the paper's 0.2; the paper's spiral (Fig. 3 D3) is "
-              "not dimensioned, ours bends 5-15 deg (problems/spiral_sharp.toml)."]
+    lines += ["", "The ideal column is a body that keeps its jammed shape exactly (jammed "
+              "stiffness 50 N m/rad, a limp vented head, no friction, no play, no tension "
+              "cap) and is steered without error: its lambda_FTL is not zero because each "
+              "new head advances straight before it is steered (Fig. 1 A2, steps 2-3) and "
+              "the rigid 15 mm segments' corners sweep the bends (0.06-0.10, the floor of "
+              "the paper's 0.09-0.2).  The model adds its fitted under-steer `steer_error` "
+              "(every joint jammed short of its bend: the heading deficit grows along a C), "
+              "the creep of the straight lead-in joints under the steering tension, and the "
+              "tension cap near 15 deg.  Since M3 the objective includes the paper's range "
+              "(`lambda_cost`; Sec. V-A is given data, not a withheld row)."]
     return lines
 
 
@@ -323,7 +369,7 @@ def render_markdown(rows, params, cost, extra_lines=()) -> str:
               "|---|---|---|---|---|---|---|---|"]
     n_num = n_sd = n_15 = n_nt = n_nt_ok = 0
     peaks = [r for r in rows if r["checkpoint"] == "peak"]
-    rows = [r for r in rows if r["checkpoint"] != "peak"]
+    rows = [r for r in rows if r["checkpoint"] not in ("peak", "lambda")]
     for r in rows:
         ratio = "" if r["ratio"] is None else f"{r['ratio']:.2f}"
         lines.append(f"| {r['scenario']} | {r['checkpoint']} | {r['phase'][-1]} | "
@@ -350,38 +396,32 @@ def render_markdown(rows, params, cost, extra_lines=()) -> str:
             lines.append(f"| {sc} | " + " | ".join(f"{v[c]:.0f}" for c in COLUMNS)
                          + f" | {'yes' if ok else 'no'} |")
     lines += ["", "## Reading the fit", "",
-              "- The objective is the sum over the given cells of (ln((model+2)/(paper+2)) / "
-              "ln 1.25)^2 for numbers and (model / 20 mN)^2 for NT cells (M2: was 10 mN, "
-              "which let the NT cells outweigh the numeric ones: with the new model the fit "
-              "then sat at 1 / 20 cells within 1 sd and 5 / 20 within a factor 1.5); NT = "
-              "a segment mean below 5 mN (assumed sensor floor).",
-              "- Model changes since the previous fit (docs/mechanics.md, M2): the tendons "
-              "are anchored in the tip and length-controlled (one tension loads every "
-              "deployed joint, instead of M's head-angle servo with a fitted head-only "
-              "coupling of 0.001); one FJM "
-              "friction per joint passage, the same for the four channels (the side-"
-              "dependent one spread ES1..ES4 by 32-128 % on S-Sharp); `k_tendon` fitted, "
-              "`tendon_coupling` fixed at 1; `paper_rig_clearance` may now reach 15 mm "
-              "(a rig whose rings are the only supports).",
+              "- The objective: over the given cells, (ln((model+2)/(paper+2)) / ln 1.25)^2 "
+              "for numbers and (model / 20 mN)^2 for NT cells, each capped at a miss of a "
+              "factor 3 (M3: the S-Sharp tendon-only bottom cells, which the model cannot "
+              "reach, cost ~350 each and drowned the rest); plus the peak-force trend "
+              "(`trend_cost`, Fig. 4) and lambda_FTL outside 0.09-0.2 (`lambda_cost`, "
+              "Sec. V-A).  NT = a segment mean below 5 mN (assumed sensor floor).",
+              "- Model changes since the previous fit (docs/mechanics.md, M3): steering "
+              "servo in FJM mode with a tension cap (the eq. (1) pull of M2 steered the "
+              "15 deg heads to 10.3 deg), FJM friction as an internal force pair (M2's "
+              "unbalanced rail friction bowed the advancing body outwards), the jam after "
+              "an extension records the shape at rest, a dead band for the rails' tips "
+              "(FJM channel play), and `jammed_lock_fraction`, which frees the vented "
+              "stiffness from the fixed 35x ratio (M2: the tendon-only and FJM cells "
+              "competed through it).",
               "- S-Sharp tendon-only bottom ring (129-249 mN): the ring sits at s = 15 mm, "
               "the distal pole of the first segment, which pivots about the entry; it is "
-              "touched only if joint 0 turns by >= 9.5 deg (2.5 mm over 15 mm).  The pull of "
-              "the tip-anchored tendon does load joint 0, but the body ahead is wedged in "
-              "the S and takes the moment through the middle ring and the walls, so the "
-              "lead-in joints bend 3-7 deg and the bottom ring sees a few to ~20 mN.  The "
-              "paper does not give the distance from the actuator to its bottom ring; a "
-              "longer free lead-in (problem files, owner P) would let the levered body "
-              "reach it.",
-              "- Top ring (Table II: NT except S-Sharp tendon-only 45 mN): the model's body "
-              "leaves the last bend with a heading error (under-steer near 15 deg, where "
-              "the eq. (1) tendon lever r sin(alpha - theta/2) vanishes, plus the jammed "
-              "body's compliance under the tendon tension), so its straight head pokes the "
-              "top ring one segment before the end.",
-              "- The soft (vented) body's stiffness is tied to the jammed one by the fixed "
-              "3400 % ratio, so the fit trades the tendon-only cells (too low on the C "
-              "middle ring and S middle phase II, too high on S middle phase III, where "
-              "the rings carry the straightening body) against the FJM cells and the "
-              "NT cells."]
+              "touched only if joint 0 turns by >= 9.5 deg (2.5 mm over 15 mm), which the "
+              "soft body wedged in the S does not do.  The paper gives no distance from the "
+              "actuator to its bottom ring (\"at the beginning ... of the pathway\", "
+              "Sec. V-B), so the problem files were left alone.",
+              "- C-Gentle top ring (Table II: NT): the FJM body reaches the end of the C "
+              "with the heading deficit of the under-steer and the lead-in creep, so its "
+              "straight head presses the top ring in phase III.",
+              "- The compass search from the built-in defaults is local: the objective is "
+              "rugged (contact switches), and the S-Sharp ES cells move by a factor 5 "
+              "between neighbouring stiffnesses."]
     lines += ["", "## Summary", "",
               f"- numeric cells within ±1 sd: {n_sd} / {n_num}",
               f"- numeric cells within a factor 1.5: {n_15} / {n_num}",

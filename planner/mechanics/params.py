@@ -71,18 +71,18 @@ class MechanicsParams:
     version : str; provenance : dict (how and when the values were obtained).
     """
 
-    k_body: float = 0.0002
+    k_body: float = 0.0008
     k_jammed: float = 1.0
     stiffness_ratio: float = 35.0
     jammed_lock_fraction: float = 0.3
     fjm_channel_play: float = 0.0005
     fjm_friction_base: float = 0.0
-    fjm_friction_per_rad: float = 0.001
-    fjm_offset_friction: float = 510.0
+    fjm_friction_per_rad: float = 0.033
+    fjm_offset_friction: float = 15.0
     offset_smoothing: float = 2e-5
     steer_error: float = 0.1
     tendon_coupling: float = 1.0
-    paper_rig_clearance: float = 0.0085
+    paper_rig_clearance: float = 0.0042
     mu_wall: float = 0.3
     k_tendon: float = 2.4e5
     tendon_max_tension: float = 3.0

@@ -62,8 +62,12 @@ Formulation
   neighbouring cycles; ``local_rounds``), each screened by a warm-started NLP (the
   feasible bends of that partition nearest the warm start: the force model is zero
   there) and scored by its simulation; the best one is refined
-  (``SimulatedForceModel.refine_top``).  The warm start is the search path or the
-  designed centre line, whichever the simulation predicts lower.
+  (``SimulatedForceModel.refine_top``).  Two starts are explored this way, the search
+  path and the designed centre line (when it is a valid plan), and the better result
+  is kept: the simulated force is rugged (a 0.75 deg step can raise it 30x), so the
+  local optimum depends on the start (s_sharp: 320 mN from the search path, 194 mN
+  from the centre line).  Finite differences re-simulate only the cycles from the
+  perturbed one on (:class:`CheckpointedSimulation`).
   ``partitions="exhaustive"`` enumerates every composition.  Measured on S-sharp
   under the CasADi core (session 1, ``bench/plan.md`` history): the DP alone (3
   candidates) is far from the exhaustive optimum (1490 candidates); the local
@@ -95,6 +99,7 @@ Formulation
 
 from __future__ import annotations
 
+import copy
 import dataclasses
 import math
 import time
@@ -649,6 +654,99 @@ class MechanicsForceModel(ForceModel):
         return out[0].copy(), out[1]
 
 
+def _stage_summary(records, K: int):
+    """(stage peaks (K,) mN, time-weighted mean wall force mN) of simulation records, as
+    ``planner.mechanics.simulate`` aggregates them (stage m: ``ell`` in (m-1, m])."""
+    sp = np.zeros(K)
+    for r in records:
+        m = min(max(int(math.ceil(r.ell - 1e-9)) - 1, 0), K - 1)
+        sp[m] = max(sp[m], r.peak_force)
+    mean = float(np.average([r.wall_force for r in records],
+                            weights=[max(r.duration, 1e-6) for r in records]))
+    return 1e3 * sp, 1e3 * mean
+
+
+class CheckpointedSimulation:
+    """Re-simulate a plan from the start of cycle c (finite differences of the simulation).
+
+    The states before cycle c do not depend on cycle c's bends, so a perturbation of
+    cycle c only needs cycles c.. again.  :meth:`base` runs the simulator
+    (:class:`planner.mechanics.ftl.FtlSimulator`, set up as ``planner.mechanics.simulate``
+    sets it up) and keeps a copy of it at the start of every cycle (taken when ``run``
+    sets ``cycle_index``); :meth:`resume` continues a copy with other cycles.  The copies
+    share the model, environment, spec and parameters (read-only;
+    ``FtlSimulator.__deepcopy__``).  The result must equal
+    ``simulate``'s: :class:`SimulatedForceModel` checks the base run against it and stops
+    using checkpoints if they ever differ (``stats["checkpoint_mismatch"]``).
+    """
+
+    def __init__(self, problem, mode: str, params=None):
+        from .mechanics import Env, load_params
+        self.problem = problem
+        self.mode = mode
+        self.params = params or load_params()
+        self.env = Env.from_problem(problem)
+        self.spec = problem.robot
+        self.snaps: list = []
+        self.records: list = []
+
+    def _sim(self, signed, cycles):
+        from .mechanics.ftl import FtlSimulator
+
+        class _Snapshotting(FtlSimulator):
+            snaps = None
+
+            @property
+            def cycle_index(self):
+                return self._ci
+
+            @cycle_index.setter
+            def cycle_index(self, v):
+                if v >= 0 and self.snaps is not None:
+                    self.snaps.append((len(self.records), self._copy()))
+                self._ci = v
+
+            def _copy(self):
+                # FtlSimulator.__deepcopy__ shares the model, environment, spec and
+                # parameters and rebuilds its compiled-kernel context (addresses of its
+                # own arrays) lazily; the records so far stay with the base run
+                recs, snaps = self.records, self.snaps
+                self.records, self.snaps = [], None
+                try:
+                    return copy.deepcopy(self)
+                finally:
+                    self.records, self.snaps = recs, snaps
+
+        sim = _Snapshotting(self.spec, self.env, np.asarray(signed, float), cycles,
+                            self.mode, self.params, record_rects=False)
+        if getattr(self.problem, "paper", None):
+            sim.tube_extra = self.params.paper_rig_clearance
+        return sim
+
+    def base(self, signed, cycles) -> list:
+        """Run the whole plan (signed bends (n,) rad, cycles), keeping the checkpoints;
+        returns the state records."""
+        sim = self._sim(signed, cycles)
+        sim.snaps = []
+        self.records = sim.run()
+        self.snaps = sim.snaps
+        return self.records
+
+    def resume(self, c: int, signed, cycles) -> list:
+        """Records of the plan whose cycles from ``c`` on are ``cycles[c:]`` (the ones
+        before must equal :meth:`base`'s), from the checkpoint of cycle ``c`` (used once)."""
+        n_before, sim = self.snaps[c]
+        self.snaps[c] = (n_before, None)
+        if sim is None:
+            raise RuntimeError(f"checkpoint {c} was used already")
+        sim.cycles = list(cycles[c:])
+        sim.path = np.asarray(signed, float)
+        sim.records = []
+        recs = sim.run()
+        # run() starts with a re-solve of the checkpoint's state ("start"): drop it
+        return self.records[:n_before] + recs[1:]
+
+
 class SimulatedForceModel(MechanicsForceModel):
     """The simulator's predicted wall force (``planner.mechanics.simulate``, the model the
     plan reports), linearised by finite differences: the NLP's objective agrees with the
@@ -670,8 +768,11 @@ class SimulatedForceModel(MechanicsForceModel):
     move together, which is the NLP's equal-bend constraint, so ``J`` is exact to first
     order in the feasible subspace), step ``fd_step`` rad (towards the inside of the
     bend limit).  :meth:`ChainNLP.solve`'s trust-region loop accepts a step only when
-    the *simulated* merit decreases (the simulator is the acceptance test).  Cost: one
-    simulation (~0.1 s, 12 slots) per cycle and linearisation.
+    the *simulated* merit decreases (the simulator is the acceptance test).  Cost per
+    linearisation: one base run plus one partial run per cycle (cycle c re-simulated
+    from a checkpoint, :class:`CheckpointedSimulation`, verified against ``simulate``).
+    An unconverged simulation counts as infinite force (:meth:`true_forces`).
+    ``stats`` counts simulations, resumed runs, linearisations and their time.
     """
 
     name = "mechanics-simulation"
@@ -687,6 +788,8 @@ class SimulatedForceModel(MechanicsForceModel):
     #: fell 366 -> 244 mN in 4 linearisations, bench/plan.md)
     refine_top = 1
     max_outer = 6
+    #: refine the best partition from the other warm start too (search path / centre line)
+    second_start = True
 
     def __init__(self, problem, mode: str = "fjm", n: int | None = None):
         t0 = time.perf_counter()
@@ -698,6 +801,7 @@ class SimulatedForceModel(MechanicsForceModel):
         self._ctx = (tuple([1] * self.n), "ES1")
         self._cache: dict = {}
         self._lin = None
+        self._resume_verified = False
         self.stats = {"simulations": 0, "time_s": 0.0, "linearisations": 0}
         self.build_time_s = time.perf_counter() - t0
 
@@ -716,16 +820,20 @@ class SimulatedForceModel(MechanicsForceModel):
         hit = self._cache.get(key)
         if hit is not None:
             return hit[0].copy(), hit[1], hit[2]
-        from . import mechanics
         th, g = split_bends(b, 2)
         order = (strategy_order(strat, self.problem.robot.fjm_count)
                  if self.mode == "fjm" else ())
         cycles = cycles_from_bends(b, part, 2, order)
         t0 = time.perf_counter()
-        pred = mechanics.simulate(self.problem, th, g, cycles, mode=self.mode,
-                                  strategy=strat if self.mode == "fjm" else "ES1",
-                                  record_rects=False)
-        self.stats["simulations"] += 1
+        n0 = PREDICT_STATS["simulations"]
+        # through predict()'s memo: the discrete choices and the plan stage simulate the
+        # same plans again (choose_by_simulation's ES1 runs, the naive plan)
+        pred = predict(self.problem, th, g, cycles, mode=self.mode,
+                       strategy=strat if self.mode == "fjm" else "ES1", record_rects=False)
+        if pred is None:
+            raise SolveFailedError(f"the mechanics model could not simulate a plan of "
+                                   f"{self.problem.name}.", status="simulation_failed")
+        self.stats["simulations"] += PREDICT_STATS["simulations"] - n0
         self.stats["time_s"] += time.perf_counter() - t0
         sp = np.zeros(self.K)
         for r in pred.steps:
@@ -777,13 +885,23 @@ class SimulatedForceModel(MechanicsForceModel):
         J = np.zeros((K, n))
         g = np.zeros(n)
         j = 0
-        for k in self._ctx[0]:
+        ck = self._checkpointed(b, f0, m0)
+        for c, k in enumerate(self._ctx[0]):
             h = self.fd_step
             if np.max(b[j:j + k]) + h > self.lim:
                 h = -h
             bp = b.copy()
             bp[j:j + k] += h
-            f1, m1, _ = self.simulate(bp)
+            if ck is not None:
+                # only cycles c.. are simulated again (the states before do not change)
+                t0 = time.perf_counter()
+                f1, m1, ok = self._resume_checked(ck, c, bp)
+                if not ok:
+                    ck = None
+                self.stats["resumed"] = self.stats.get("resumed", 0) + 1
+                self.stats["time_s"] += time.perf_counter() - t0
+            else:
+                f1, m1, _ = self.simulate(bp)
             # J @ (h * indicator of the cycle) = f1 - f0, spread evenly over its slots
             J[:, j:j + k] = ((f1 - f0) / (h * k))[:, None]
             g[j:j + k] = (m1 - m0) / (h * k)
@@ -797,6 +915,59 @@ class SimulatedForceModel(MechanicsForceModel):
         return np.concatenate([1e-3 * f0, 1e-3 * J.reshape(-1, order="F"), [1e-3 * m0],
                                1e-3 * g, b, [self.mu]])
 
+    #: finite differences from checkpoints (:class:`CheckpointedSimulation`); switched
+    #: off for good if a base run ever differs from ``simulate`` (rel. 1e-6)
+    use_checkpoints = True
+
+    def _cycles(self, b):
+        part, strat = self._ctx
+        order = (strategy_order(strat, self.problem.robot.fjm_count)
+                 if self.mode == "fjm" else ())
+        return cycles_from_bends(b, part, 2, order)
+
+    def _checkpointed(self, b, f0, m0):
+        """A :class:`CheckpointedSimulation` whose base run at ``b`` matched ``simulate``
+        (peaks ``f0`` mN, mean ``m0`` mN), or None (then every difference is a full
+        simulation)."""
+        if not self.use_checkpoints:
+            return None
+        t0 = time.perf_counter()
+        ck = CheckpointedSimulation(self.problem, self.mode)
+        fb, mb = _stage_summary(ck.base(b, self._cycles(b)), self.K)
+        self.stats["time_s"] += time.perf_counter() - t0
+        self.stats["checkpoint_bases"] = self.stats.get("checkpoint_bases", 0) + 1
+        if (np.max(np.abs(fb - f0)) > 1e-6 * max(1.0, float(np.max(f0)))
+                or abs(mb - m0) > 1e-6 * max(1.0, m0)):
+            self.use_checkpoints = False          # never silently: counted and reported
+            self.stats["checkpoint_mismatch"] = self.stats.get("checkpoint_mismatch", 0) + 1
+            return None
+        return ck
+
+    def _resume_checked(self, ck, c, bp):
+        """(stage peaks, mean) of bends ``bp`` resumed from checkpoint ``c``; the first
+        resume of this model is compared with a full simulation (rel. 1e-4) and any
+        difference or error switches checkpoints off (counted in ``stats``)."""
+        K = self.K
+        try:
+            f1, m1 = _stage_summary(ck.resume(c, bp, self._cycles(bp)), K)
+        except Exception:  # noqa: BLE001 - e.g. a simulator state that cannot be copied
+            self.use_checkpoints = False
+            self.stats["checkpoint_error"] = self.stats.get("checkpoint_error", 0) + 1
+            f1, m1, _ = self.simulate(bp)
+            return f1, m1, False
+        if not self._resume_verified:
+            fs, ms, _ = self.simulate(bp)
+            # the resumed run re-solves the checkpoint's state once (run() starts with a
+            # "start" state): measured differences <= 1e-7 mN peak, 2e-4 mN mean
+            if (np.max(np.abs(fs - f1)) > 1e-4 * max(1.0, float(np.max(fs))) + 1e-3
+                    or abs(ms - m1) > 1e-4 * max(1.0, ms) + 1e-3):
+                self.use_checkpoints = False
+                self.stats["checkpoint_mismatch"] = self.stats.get("checkpoint_mismatch",
+                                                                   0) + 1
+                return fs, ms, False
+            self._resume_verified = True
+        return f1, m1, True
+
     def screening_values(self, bends, partition, strategy):
         """A zero force model centred at ``bends`` (only the proximal term): screening
         solves find the feasible bends of each partition nearest the warm start, which
@@ -806,8 +977,15 @@ class SimulatedForceModel(MechanicsForceModel):
         return np.concatenate([np.zeros(K + K * n + 1 + n), b, [self.mu]])
 
     def true_forces(self, bends):
+        """Simulated (stage peaks (K,) mN, mean mN) of the plan at ``bends``; an
+        unconverged simulation (``Prediction.status``) counts as infinite force, so such
+        a step or candidate is never accepted (counted in ``stats["unconverged"]``;
+        measured: 8 of 56 simulations on s_sharp, all of them > 800 mN)."""
         b = np.asarray(bends, float).ravel()
-        f, m, _ = self.simulate(b)
+        f, m, pred = self.simulate(b)
+        if pred.status != "ok":
+            self.stats["unconverged"] = self.stats.get("unconverged", 0) + 1
+            return np.full_like(f, np.inf), float("inf")
         self._secant(b, f, m)
         return f, m
 
@@ -934,7 +1112,7 @@ def model_agreement(problem, mode: str = "fjm", *, steps_deg=(1.0, 3.0), n_dirs:
             d = rng.normal(size=n)
             d *= math.radians(step) / np.max(np.abs(d))
             b = np.clip(ref + d, -lim, lim)
-            f, _m = sim.true_forces(b)
+            f, _m, _p = sim.simulate(b)
             lin = float(np.max(f0 + J @ (b - ref)))
             cf, _cm = core.true_forces(b)
             pts.append({"kind": "perturbed", "step_deg": float(step), "sim_mN": float(f.max()),
@@ -944,7 +1122,7 @@ def model_agreement(problem, mode: str = "fjm", *, steps_deg=(1.0, 3.0), n_dirs:
     for part in partitions:
         b = ChainNLP.project_bends(ref, part, lim)
         sim.set_context(part, "ES1")
-        f, _m = sim.true_forces(b)
+        f, _m, _p = sim.simulate(b)
         cf, _cm = core.true_forces(b)
         pts.append({"kind": "partition", "partition": list(part), "sim_mN": float(f.max()),
                     "core_mN": float(cf.max())})
@@ -1238,7 +1416,9 @@ class ChainNLP:
             max_outer = getattr(fm, "max_outer", 10)
         fm.set_context(partition, strategy)
         seq = fm.sequential
-        b0 = self.bends_of(x)
+        # forces are evaluated at the bends snapped to exactly equal bends per cycle (the
+        # plan's own bends, so later simulations of the plan are memo hits)
+        b0 = self.project(self.bends_of(x), partition)
         fpar = fm.values(b0, partition, strategy) if fparams is None else np.asarray(fparams)
         P_reg, lb, ub, key = self.regions.assign(self.samples_of(x))
         t_total = 0.0
@@ -1261,7 +1441,8 @@ class ChainNLP:
             # the start's true merit only matters for a feasible start (an infeasible
             # one accepts the first feasible solve): not evaluated otherwise (the true
             # force costs 4-160 ms per evaluation)
-            merit = self._true_merit(x, P_reg, fpar) if start_feasible else float("nan")
+            merit = (self._true_merit(x, P_reg, fpar, partition) if start_feasible
+                     else float("nan"))
         outer_done = 0
         relin = False
         trials: list = []     # (model merit, true merit, step rad) of every trial step
@@ -1307,8 +1488,8 @@ class ChainNLP:
             # trust-region acceptance on the true force
             p = np.concatenate([P_t.reshape(-1, order="F"), np.ravel(fpar)])
             pred = float(self._eval(x=x_try, p=p)["J"])
-            b_new = self.bends_of(x_try)
-            new_merit = self._true_merit(x_try, P_t, None)
+            b_new = self.project(self.bends_of(x_try), partition)
+            new_merit = self._true_merit(x_try, P_t, None, partition)
             step = float(np.max(np.abs(b_new - b0))) if b_new.size else 0.0
             if fparams is None or _outer > 0:   # a real linearisation (not screening)
                 trials.append((pred, new_merit, step))
@@ -1344,7 +1525,7 @@ class ChainNLP:
         lbx, ubx, lbg, ubg = self._bounds(partition, lb, ub)
         viol = self._violations(x, gval, lbx, ubx, lbg, ubg, skip=("epi",) if seq else ())
         if seq:
-            f, mean = fm.true_forces(self.bends_of(x))
+            f, mean = fm.true_forces(self.project(self.bends_of(x), partition))
             obj = self.w.peak * float(np.max(f)) + self.w.mean * mean + float(out["rest"])
         else:
             f = np.asarray(out["f"]).ravel()
@@ -1363,9 +1544,13 @@ class ChainNLP:
     mu0 = 3e3
     tol_merit = 0.05
 
-    def _true_merit(self, x, P_reg, fpar) -> float:
-        """Objective with the true (not linearised) force of a sequential model."""
-        f, mean = self.force_model.true_forces(self.bends_of(x))
+    def _true_merit(self, x, P_reg, fpar, partition=None) -> float:
+        """Objective with the true (not linearised) force of a sequential model (at the
+        bends snapped to ``partition`` when given)."""
+        b = self.bends_of(x)
+        if partition is not None:
+            b = self.project(b, partition)
+        f, mean = self.force_model.true_forces(b)
         p = np.concatenate([P_reg.reshape(-1, order="F"),
                             np.zeros(self._fparam_n) if fpar is None else np.ravel(fpar)])
         rest = float(self._eval(x=x, p=p)["rest"])
@@ -1664,15 +1849,20 @@ def optimize(problem, search_result=None, mode: str = "fjm", solver: str = "ipop
     nlp.force_model.reset()       # the same answer as in a fresh process
     warm_source = "search" if search_result is not None else "given"
     fm0 = nlp.force_model
+    other_start = None
     if isinstance(fm0, SimulatedForceModel) and mode in ("fjm", "tdcr"):
         # the search path or the designed centre line (when it is a valid plan), whichever
-        # the simulation predicts lower (one segment per cycle): 2 simulations
+        # the simulation predicts lower (one segment per cycle): 2 simulations; the other
+        # one is a second start of the refinement (the simulated force is rugged: on
+        # s_sharp the lower start refined to 320 mN, the other to 244 mN)
         rc = reference_candidate(problem, like=warm_bends)
         if rc is not None and not np.array_equal(rc[1], warm_bends):
             s0 = "ES1" if strategy is None else str(strategy).upper()
             fs, ms, _ = fm0.simulate(warm_bends, rc[0], s0)
             fr, mr, _ = fm0.simulate(rc[1], rc[0], s0)
+            other_start = ("reference", np.asarray(rc[1], float))
             if fr.max() + 0.5 * mr < fs.max() + 0.5 * ms:
+                other_start = (warm_source, warm_bends)
                 warm_bends = np.asarray(rc[1], float)
                 warm_source = "reference"
         say(f"warm start: {warm_source} bends")
@@ -1710,53 +1900,72 @@ def optimize(problem, search_result=None, mode: str = "fjm", solver: str = "ipop
     first = strategies[0]
     records: list[SolveRecord] = []
     fm = nlp.force_model
-    # stage 1: screen every candidate partition (for a sequential force model with one
-    # linearisation about the warm start, shared by all candidates)
-    fpar0 = fm.screening_values(warm_bends, cands[0], first) if fm.sequential else None
-    screened: list[SolveRecord] = []
-    for i, part in enumerate(cands):
-        # warm start from the previous candidate's solution (projected onto this
-        # partition): a few iterations instead of a cold start
-        prev = screened[-1].x if screened else None
-        rec = nlp.solve(part, first, warm_bends if prev is None else None, x0=prev,
-                        max_outer=1, fparams=fpar0)
-        records.append(rec)
-        if rec.success:
-            screened.append(rec)
-        if progress and (i < 10 or i == len(cands) - 1 or i % 50 == 0):
-            say(f"optimise: candidate {i + 1}/{len(cands)} {list(part)} {rec.status}: "
-                f"model peak {rec.force_peak_mN:.1f} mN, {rec.solve_time_s * 1e3:.0f} ms")
-    screened.sort(key=lambda r: r.total)
-    best: SolveRecord | None = screened[0] if screened else None
-    if local_rounds is None:      # 3D solves cost ~10x more and use the stand-in model
-        local_rounds = 1 if problem.dim == 2 else 0
-    if best is not None and local_rounds > 0 and partitions == "dp":
-        seen = {r.partition: r for r in records}
-        best, n_ls = local_partition_search(nlp, best, seen, first, kmax, fpar0,
-                                            rounds=local_rounds, progress=progress)
-        records.extend(r for r in seen.values() if r not in records)
-        screened = sorted([r for r in seen.values() if r.success], key=lambda r: r.total)
-        say(f"local search over partitions: {n_ls} more candidates, best "
-            f"{list(best.partition)}")
-    # stage 2: refine the best few with the full trust-region loop
-    refined: list[SolveRecord] = []
     if refine_top is None:
         refine_top = getattr(fm, "refine_top", 2)
     if max_outer is None:
         max_outer = getattr(fm, "max_outer", 10)
-    if fm.sequential:
-        for rec0 in screened[: max(1, int(refine_top))]:
-            rec = nlp.solve(rec0.partition, first, x0=rec0.x, max_outer=max_outer)
+    if local_rounds is None:      # 3D solves cost ~10x more and use the stand-in model
+        local_rounds = 1 if problem.dim == 2 else 0
+
+    def explore(wb, label, rounds):
+        """Screen the candidate partitions from warm start ``wb`` (+ local search), then
+        refine the best ``refine_top``; returns (best, refined)."""
+        # stage 1: screen every candidate partition (for a sequential force model with
+        # one parameter set about the warm start, shared by all candidates)
+        fpar0 = fm.screening_values(wb, cands[0], first) if fm.sequential else None
+        screened: list[SolveRecord] = []
+        mine: list[SolveRecord] = []
+        for i, part in enumerate(cands):
+            # warm start from the previous candidate's solution (projected onto this
+            # partition): a few iterations instead of a cold start
+            prev = screened[-1].x if screened else None
+            rec = nlp.solve(part, first, wb if prev is None else None, x0=prev,
+                            max_outer=1, fparams=fpar0)
             records.append(rec)
+            mine.append(rec)
             if rec.success:
-                refined.append(rec)
-            if rec.success and rec.total < best.total:
-                best = rec
-        if best is not None:
-            say(f"refined the best {min(len(screened), refine_top)} partition(s): "
-                f"{len(best.partition)} cycles, peak {best.force_peak_mN:.1f} mN")
-    else:
-        refined = screened[: max(1, int(refine_top))]
+                screened.append(rec)
+            if progress and (i < 10 or i == len(cands) - 1 or i % 50 == 0):
+                say(f"optimise ({label} start): candidate {i + 1}/{len(cands)} {list(part)} "
+                    f"{rec.status}: model peak {rec.force_peak_mN:.1f} mN, "
+                    f"{rec.solve_time_s * 1e3:.0f} ms")
+        screened.sort(key=lambda r: r.total)
+        best = screened[0] if screened else None
+        if best is not None and rounds > 0 and partitions == "dp":
+            seen = {r.partition: r for r in mine}
+            best, n_ls = local_partition_search(nlp, best, seen, first, kmax, fpar0,
+                                                rounds=rounds, progress=progress)
+            records.extend(r for r in seen.values() if r not in records)
+            screened = sorted([r for r in seen.values() if r.success], key=lambda r: r.total)
+            say(f"local search over partitions: {n_ls} more candidates, best "
+                f"{list(best.partition)}")
+        # stage 2: refine the best few with the full trust-region loop
+        refined: list[SolveRecord] = []
+        if fm.sequential:
+            for rec0 in screened[: max(1, int(refine_top))]:
+                rec = nlp.solve(rec0.partition, first, x0=rec0.x, max_outer=max_outer)
+                records.append(rec)
+                if rec.success:
+                    refined.append(rec)
+                if rec.success and rec.total < best.total:
+                    best = rec
+            if best is not None:
+                say(f"refined the best {min(len(screened), refine_top)} partition(s) "
+                    f"({label} start): {len(best.partition)} cycles, peak "
+                    f"{best.force_peak_mN:.1f} mN")
+        else:
+            refined = screened[: max(1, int(refine_top))]
+        return best, refined
+
+    best, refined = explore(warm_bends, warm_source, local_rounds)
+    if other_start is not None and getattr(fm, "second_start", False):
+        r2 = getattr(fm, "second_local_rounds", None)
+        best2, refined2 = explore(other_start[1], other_start[0],
+                                  local_rounds if r2 is None else r2)
+        refined = refined + refined2
+        if best2 is not None and (best is None or best2.total < best.total):
+            best = best2
+            warm_source = other_start[0]
     if best is not None and len(strategies) > 1 and fm.depends_on_strategy:
         for s in strategies[1:]:
             rec = nlp.solve(best.partition, s, x0=best.x)
@@ -1869,7 +2078,7 @@ def optimize(problem, search_result=None, mode: str = "fjm", solver: str = "ipop
 
 #: memo of :func:`predict`: key -> (problem, Prediction); bounded (oldest dropped first)
 _PREDICT_CACHE: dict = {}
-_PREDICT_CACHE_SIZE = 64
+_PREDICT_CACHE_SIZE = 256
 #: predict() calls and how many were answered from the memo (for the benchmark)
 PREDICT_STATS = {"calls": 0, "hits": 0, "simulations": 0, "time_s": 0.0}
 
@@ -2006,7 +2215,7 @@ def predict(problem, bends, directions, cycles, *, mode: str = "fjm", strategy: 
     """
     PREDICT_STATS["calls"] += 1
     key = _predict_key(problem, bends, directions, cycles, mode, strategy)
-    for rr in ((True,) if record_rects else (False, True)):
+    for rr in ((True,) if record_rects else (True, False)):
         hit = _PREDICT_CACHE.get(key + (rr,))
         if hit is not None and hit[0] is problem:
             PREDICT_STATS["hits"] += 1

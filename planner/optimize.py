@@ -44,18 +44,19 @@ Formulation
   per cycle, 0.5 deg) with a proximal term and a trust region on every bend, and
   :meth:`ChainNLP.solve` re-linearises at each accepted step; a step is accepted only
   if the *simulated* merit decreases.  The geometry stays exact CasADi.  Measured
-  (``jsnake bench plan``, "Force-model agreement", mechanics model M3): for 0.5 deg
-  steps the linearisation is within x1.25 of the simulation on c_gentle, c_sharp,
-  s_sharp and spiral_sharp (0.87-1.21) but not on s_gentle (1.2-9.3: its simulated
-  peak is non-smooth there), and at 1-3 deg a step can press the body into a ring
-  and the simulated force jumps up to 25x (the trust region rejects such steps);
-  the CasADi force core (:class:`MechanicsForceModel`, ``--force-model core``: one
-  equilibrium per stage with every FJM jammed at the planned bends) predicts a
-  median 11-131 % of the simulated peak (0-449 % point to point) and ranks the
-  partitions with Spearman -0.90..0.87, because the simulated force is carried by
-  states it does not model (advance sub-steps along the interpolated rails, the
-  steer's under-bend, the extension friction).  Cost: one simulation (~0.1 s for 12 slots) per
-  cycle and linearisation; 40-70 simulations per optimisation.
+  (``jsnake bench plan``, "Force-model agreement", mechanics model M3 as refitted):
+  for 0.5 deg steps the linearisation is within x1.25 of the simulation on c_gentle,
+  c_sharp, s_sharp and spiral_sharp (0.81-1.01) but not everywhere on s_gentle
+  (0.12-1.19: its simulated peak is non-smooth there), and at 1-3 deg a step can
+  press the body into a ring and the simulated force jumps up to 25x (the trust
+  region rejects such steps); the CasADi force core (:class:`MechanicsForceModel`,
+  ``--force-model core``: one equilibrium per stage with every FJM jammed at the
+  planned bends) predicts a median 0-116 % of the simulated peak (0-538 % point to
+  point) and ranks the partitions with Spearman 0.00-0.87, because the simulated
+  force is carried by states it does not model (advance sub-steps along the
+  interpolated rails, the steer's under-bend, the extension friction).  Cost: per
+  linearisation one base run and one partial run per cycle; 55-72 full simulations
+  (~0.1-0.15 s each for 12 slots) and ~70 partial ones per optimisation.
   3D problems (the mechanics model is planar) use :class:`ClearanceForceModel`,
   a smooth wall-proximity stand-in, and say so in the plan.
 * **Discrete choices**: candidate partitions from a segmented-least-squares DP over

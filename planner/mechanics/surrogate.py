@@ -16,9 +16,9 @@ length-controlled tendon of its side (docs/mechanics.md, "tendon drive").
 
 Agreement with the simulator (measured, ``jsnake bench plan``, "Force-model agreement"):
 this reduced model is NOT what the plan is judged by.  About the reference bends of the
-2D channels its peak is a median 11-131 % of ``simulate``'s (0-449 % point to point,
-mechanics model M3; before M3: s_sharp 110 vs 518 mN) and it ranks cycle partitions
-differently (Spearman -0.90..0.87; before M3 it gave [1]*12 and [2, 4, 4, 2] the same
+2D channels its peak is a median 0-116 % of ``simulate``'s (0-538 % point to point,
+mechanics model M3 as refitted; before M3: s_sharp 110 vs 518 mN) and it ranks cycle
+partitions differently (Spearman 0.00-0.87; before M3 it gave [1]*12 and [2, 4, 4, 2] the same
 force, the simulation 518 vs 10347 mN on s_sharp), because the simulated peak is carried by states
 this stage model leaves out: the advance sub-steps (rest angles interpolated between world
 joints while the body slides along the rails), the jammed shape set by the steer's

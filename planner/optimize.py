@@ -798,10 +798,12 @@ class SimulatedForceModel(MechanicsForceModel):
     #: rad, initial trust radius on every bend (the loop doubles or halves it)
     trust = math.radians(3.0)
     #: refinement budget: screened partitions refined and linearisations per refinement
-    #: (each linearisation costs one simulation per cycle; measured on s_sharp, the peak
-    #: fell 366 -> 244 mN in 4 linearisations, bench/plan.md)
+    #: (each costs a base run and one partial run per cycle; the loop stops earlier when
+    #: the predicted reduction falls below ``ChainNLP.tol_merit``).  Measured under M3 as
+    #: refitted (optimize + choose_by_simulation, search seed 0): s_sharp 729 mN with 6,
+    #: 502 mN with 10 (naive 1206; CPU 6.8 -> 8.6 s); c_gentle 205 mN with either
     refine_top = 1
-    max_outer = 6
+    max_outer = 10
     #: refine the best partition from the other warm start too (search path / centre line)
     second_start = True
 

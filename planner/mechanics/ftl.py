@@ -210,7 +210,7 @@ class FtlSimulator:
         # the same FJM state as the last call (the servo's re-solves, slack after jam,
         # steer after advance): the same arrays (copies)
         key = (self.ell, np.asarray(u, float).tobytes(), tuple(
-            (f.jammed, f.depth, f.index in self.riding, f.rest.tobytes())
+            (f.jammed, f.depth, f.index in self.riding, np.asarray(f.rest, float).tobytes())
             for f in self.fjms))
         memo = getattr(self, "_fjm_memo", None)
         if memo is None or memo[0] != key:

@@ -1184,6 +1184,7 @@ class TwinSim:
         r, alpha = self.spec.cap_radius, self.spec.tendon_polar
 
         hold = {"capped": False}
+        every = max(1, int(round(0.025 / float(self.m.opt.timestep))))   # 25 ms
 
         def on_step(i):
             if i < n_ramp:
@@ -1192,7 +1193,7 @@ class TwinSim:
                     return
                 self.tendon_pull = start + (pull_end - start) * (i + 1) / n_ramp
                 return
-            if not servo or (i - n_ramp) % 25:
+            if not servo or (i - n_ramp) % every:
                 return
             # FJM mode (the quasi-static model's M3 drive, docs/mechanics.md "tendon
             # drive"): every 25 ms the motor corrects the pull until the head joints' mean

@@ -302,3 +302,14 @@ def test_params_round_trip_and_bad_file(tmp_path):
     bad.write_text('{"k_body": "stiff"}')
     with pytest.raises(BadInputError, match="k_body"):
         load_params(bad)
+
+
+@pytest.mark.parametrize("field,value", [("jammed_lock_fraction", 1.0),
+                                         ("jammed_lock_fraction", -0.1),
+                                         ("tendon_max_tension", 0.0)])
+def test_params_file_out_of_range_is_bad_input_naming_the_field(tmp_path, field, value):
+    # a lock fraction >= 1 would make the vented FJM's stiffness negative (M3)
+    bad = tmp_path / "bad.json"
+    bad.write_text(f'{{"{field}": {value}}}')
+    with pytest.raises(BadInputError, match=field):
+        load_params(bad)

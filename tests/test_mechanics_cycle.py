@@ -171,7 +171,7 @@ def test_no_cycle_by_cycle_shape_degradation_on_a_constant_curvature_channel(deg
 @pytest.mark.xfail(strict=True, reason="known miss (docs/mechanics.md, 'Known limitations'): "
                    "the calibrated stiff rails (k_jammed 1 N m/rad) with the fitted 10 % "
                    "under-steer hold the straight-advancing head against the tube wall: FJM "
-                   "peak 422 / 1432 mN vs tendon-only 342 / 705 mN at 10 / 15 deg; the mean "
+                   "peak 402 / 1414 mN vs tendon-only 342 / 705 mN at 10 / 15 deg; the mean "
                    "wall force is far lower (46 vs 320 mN at 10 deg)")
 @pytest.mark.parametrize("deg", [10, 15])
 def test_fjm_peak_below_tendon_only_on_a_constant_curvature_channel(deg):

@@ -23,7 +23,7 @@ import numpy as np
 from .chain import SAMPLE_T, ChainModel, smooth_pos
 
 _GENTLE = math.radians(10.0)
-_SERVO_TOL = math.radians(1e-4)   # rad, head angle tolerance of the steering servo
+_SERVO_TOL = 1e-11   # rad, head angle tolerance of the steering servo
 _MODEL_CACHE: dict = {}
 
 
@@ -819,16 +819,23 @@ class FtlSimulator:
             self._servo_pull(side, cmd, kk)
         self.solve_state("steer", self.params.steer_time)
 
-    def _servo_pull(self, side, cmd, kk, tol=_SERVO_TOL, max_iter=12):
+    def _servo_pull(self, side, cmd, kk, tol=_SERVO_TOL, max_iter=16):
         """Adjust the pull of tendon ``side`` so that the mean of the ``kk`` head joints
         reaches ``cmd`` (rad) in equilibrium, the tension capped at
         ``params.tendon_max_tension`` (docs/mechanics.md, "tendon drive").
 
-        Newton on the pull: the sensitivity of the equilibrium to the pull comes from the
-        model's Jacobian at the solution (implicit function theorem, one linear solve)."""
+        Root of ``h(pull) = max(T / T_max - 1, s (head - cmd) / |cmd|)`` (s = sign of
+        the command; h grows with the pull): Newton steps from the model's Jacobian at the
+        solution (implicit function theorem, one linear solve), kept inside the bracket
+        of the pulls seen so far, bisection when a step leaves it or after 6 steps (a
+        contact that switches makes h jump).  Unconverged after ``max_iter`` solves, the
+        pull is the bracket's lower end (tension below the cap)."""
         n = self.N
         tmax = float(self.params.tendon_max_tension)
-        for _it in range(max_iter):
+        sgn = 1.0 if cmd >= 0 else -1.0
+        scale = max(abs(cmd), 1e-3)
+        lo = hi = None                      # (pull, h) with h < 0, h > 0
+        for it in range(max_iter):
             P, mj, _u = self._params(None)
             z = self._warm(mj)
             self._assign(P, z, mj)
@@ -836,12 +843,21 @@ class FtlSimulator:
             for i in range(mj):
                 self.z_by_body[mj - 1 - i] = float(z[i])
             self.T = np.array(z[n:], float)
-            short = cmd - float(np.mean(z[mj - kk:mj]))
+            head = float(np.mean(z[mj - kk:mj]))
             T = float(z[n + side])
-            over = T > tmax * (1 + 1e-3)
-            at_cap = T >= tmax * (1 - 1e-3)
-            if not over and (abs(short) < tol or (at_cap and short * np.sign(cmd) > 0)):
+            h_cap, h_ang = T / tmax - 1.0, sgn * (head - cmd) / scale
+            h = max(h_cap, h_ang)
+            pull = float(self.tendon_pull[side])
+            if abs(h) <= (tol / scale if h_ang >= h_cap else 1e-10):
                 return
+            if T <= 1e-9 and h_ang > 0:
+                # the head is already past the command with the tendon slack (walls bend
+                # it): a tendon cannot push, nothing to servo
+                return
+            if h < 0:
+                lo = (pull, h) if lo is None or pull > lo[0] else lo
+            else:
+                hi = (pull, h) if hi is None or pull < hi[0] else hi
             num = self.model._numeric()
             _r, J = (num.resjac_vm if self.reference else num.resjac)(z, P)
             rhs = np.zeros(self.model.nz)
@@ -850,21 +866,21 @@ class FtlSimulator:
             try:
                 dz = np.linalg.solve(J, rhs)     # dz per unit of (kt sp') d pull
             except np.linalg.LinAlgError:
-                return
-            dq = float(np.mean(dz[mj - kk:mj]))
-            dT = float(dz[n + side])
-            if abs(dq) < 1e-15:
-                return
-            step = short / dq                      # in units of kt sp' d pull (N)
-            if over or (dT * step > 0 and T + dT * step > tmax):
-                if abs(dT) < 1e-15:
-                    return
-                step = (tmax - T) / dT
+                dz = np.zeros(self.model.nz)
+            if h_ang >= h_cap:
+                dh = sgn * float(np.mean(dz[mj - kk:mj])) / scale
+            else:
+                dh = float(dz[n + side]) / tmax
             kt = self.params.k_tendon
-            dpull = step / kt
-            if T <= 1e-9:
-                dpull = max(dpull, 0.0)
-            self.tendon_pull[side] += dpull
+            new = pull - h / dh / kt if abs(dh) > 1e-15 and T > 1e-9 else None
+            if lo is not None and hi is not None:
+                if new is None or not lo[0] < new < hi[0] or it >= 6:
+                    new = 0.5 * (lo[0] + hi[0])
+            elif new is None:
+                new = pull + (1e-5 if h < 0 else -1e-5)
+            self.tendon_pull[side] = new
+        if lo is not None:
+            self.tendon_pull[side] = lo[0]
 
     def _jam(self, f, ci):
         mj, frac, u = self._joint_world()

@@ -71,20 +71,20 @@ class MechanicsParams:
     version : str; provenance : dict (how and when the values were obtained).
     """
 
-    k_body: float = 0.0008
+    k_body: float = 0.0002
     k_jammed: float = 1.0
     stiffness_ratio: float = 35.0
     jammed_lock_fraction: float = 0.3
     fjm_channel_play: float = 0.0005
     fjm_friction_base: float = 0.0
-    fjm_friction_per_rad: float = 0.033
-    fjm_offset_friction: float = 15.0
+    fjm_friction_per_rad: float = 0.543
+    fjm_offset_friction: float = 7.45
     offset_smoothing: float = 2e-5
     steer_error: float = 0.1
     tendon_coupling: float = 1.0
     paper_rig_clearance: float = 0.0042
     mu_wall: float = 0.3
-    k_tendon: float = 2.4e5
+    k_tendon: float = 59200.0
     tendon_max_tension: float = 3.0
     k_contact: float = 4000.0
     contact_smoothing: float = 5e-5
@@ -141,6 +141,14 @@ class MechanicsParams:
                     raise BadInputError(f"{file}: parameter '{key}' is {value!r}, expected a "
                                         "finite number (SI units).")
                 kw[key] = float(value)
+        lock = kw.get("jammed_lock_fraction", 0.0)
+        if not 0.0 <= lock < 1.0:
+            raise BadInputError(f"{file}: parameter 'jammed_lock_fraction' is {lock!r}, expected "
+                                "0 <= value < 1 (the share of k_jammed a vented FJM loses).")
+        for key in ("tendon_max_tension", "k_jammed", "stiffness_ratio"):
+            if key in kw and not kw[key] > 0.0:
+                raise BadInputError(f"{file}: parameter '{key}' is {kw[key]!r}, expected a "
+                                    "positive number (SI units).")
         return cls(**kw)
 
 

@@ -44,16 +44,19 @@ Formulation
   per cycle, 0.5 deg) with a proximal term and a trust region on every bend, and
   :meth:`ChainNLP.solve` re-linearises at each accepted step; a step is accepted only
   if the *simulated* merit decreases.  The geometry stays exact CasADi.  Measured
-  (``jsnake bench plan``, "Force-model agreement"): the linearisation is within
-  x1.5 of the simulation for 0.5 deg steps on every 2D channel (0.68-1.21), while at
-  1-3 deg a step can press the body into a ring and the simulated force jumps up to
-  100x (the trust region rejects such steps); the CasADi force core
-  (:class:`MechanicsForceModel`, ``--force-model core``: one equilibrium per stage with
-  every FJM jammed at the planned bends) predicted 0-11 % of the simulated peak and
-  ranked partitions differently, because the simulated force is carried by states it
-  does not model (advance sub-steps along the interpolated rails, the steer's
-  under-bend, the extension friction).  Cost: one simulation (~0.1 s for 12 slots) per
-  cycle and linearisation; 40-70 simulations per optimisation.
+  (``jsnake bench plan``, "Force-model agreement", mechanics model M3 as refitted):
+  for 0.5 deg steps the linearisation is within x1.25 of the simulation on c_gentle,
+  c_sharp, s_sharp and spiral_sharp (0.81-1.01) but not everywhere on s_gentle
+  (0.12-1.19: its simulated peak is non-smooth there), and at 1-3 deg a step can
+  press the body into a ring and the simulated force jumps up to 25x (the trust
+  region rejects such steps); the CasADi force core (:class:`MechanicsForceModel`,
+  ``--force-model core``: one equilibrium per stage with every FJM jammed at the
+  planned bends) predicts a median 0-116 % of the simulated peak (0-538 % point to
+  point) and ranks the partitions with Spearman 0.00-0.87, because the simulated
+  force is carried by states it does not model (advance sub-steps along the
+  interpolated rails, the steer's under-bend, the extension friction).  Cost: per
+  linearisation one base run and one partial run per cycle; 55-72 full simulations
+  (~0.1-0.15 s each for 12 slots) and ~70 partial ones per optimisation.
   3D problems (the mechanics model is planar) use :class:`ClearanceForceModel`,
   a smooth wall-proximity stand-in, and say so in the plan.
 * **Discrete choices**: candidate partitions from a segmented-least-squares DP over
@@ -64,10 +67,11 @@ Formulation
   there) and scored by its simulation; the best one is refined
   (``SimulatedForceModel.refine_top``).  Two starts are explored this way, the search
   path and the designed centre line (when it is a valid plan), and the better result
-  is kept: the simulated force is rugged (a 0.75 deg step can raise it 30x), so the
-  local optimum depends on the start (s_sharp: 320 mN from the search path, 194 mN
-  from the centre line).  Finite differences re-simulate only the cycles from the
-  perturbed one on (:class:`CheckpointedSimulation`).
+  is kept: the simulated force is rugged (a 1-3 deg step can raise it 25x), so the
+  local optimum depends on the start (s_sharp, mechanics model before M3: 320 mN
+  from the search path, 194 mN from the centre line).  Finite differences
+  re-simulate only the cycles from the perturbed one on
+  (:class:`CheckpointedSimulation`).
   ``partitions="exhaustive"`` enumerates every composition.  Measured on S-sharp
   under the CasADi core (session 1, ``bench/plan.md`` history): the DP alone (3
   candidates) is far from the exhaustive optimum (1490 candidates); the local
@@ -695,6 +699,16 @@ class CheckpointedSimulation:
 
         class _Snapshotting(FtlSimulator):
             snaps = None
+            #: a resumed copy skips run()'s initial "start" state: re-solving the
+            #: checkpoint's contact state can land on another equilibrium (measured after
+            #: M3: a 3131 mN release state where the full run has 0)
+            skip_start = False
+
+            def solve_state(self, kind, duration):
+                if self.skip_start and kind == "start":
+                    self.skip_start = False
+                    return None
+                return super().solve_state(kind, duration)
 
             @property
             def cycle_index(self):
@@ -742,9 +756,9 @@ class CheckpointedSimulation:
         sim.cycles = list(cycles[c:])
         sim.path = np.asarray(signed, float)
         sim.records = []
+        sim.skip_start = True        # the checkpoint's state is solved already
         recs = sim.run()
-        # run() starts with a re-solve of the checkpoint's state ("start"): drop it
-        return self.records[:n_before] + recs[1:]
+        return self.records[:n_before] + recs
 
 
 class SimulatedForceModel(MechanicsForceModel):
@@ -1387,10 +1401,59 @@ class ChainNLP:
         out = out * scale[:, None]
         return out[:, 0] if dim == 2 else out
 
+    #: solves whose result failed the exact clearance check and were re-solved with the
+    #: sampled clearance raised by the deficit (see :meth:`solve`)
+    repairs = 0
+
     def solve(self, partition, strategy: str = "ES1", warm_bends=None, *, x0=None,
               max_reassign: int = 4, max_outer: int | None = None,
-              trust: float = math.radians(1.0),
-              fparams=None) -> SolveRecord:
+              trust: float = math.radians(1.0), fparams=None) -> SolveRecord:
+        """:meth:`_solve`, then the exact check (:func:`verify_plan`) of a successful
+        result: the NLP samples 3 points per segment, and where the wall bends between
+        them (measured: spiral_sharp, (2, 4, 4, 2), segment 11 at 0.413 mm against a
+        0.5 mm margin, between its proximal pole and the 1/3 sample) the result is
+        re-solved once with the sampled clearance raised by the deficit + 0.02 mm; if
+        that fails too, the record is returned unsuccessful (status
+        "verification_failed", the check's violations) -- a successful solve is always
+        exactly feasible."""
+        rec = self._solve(partition, strategy, warm_bends, x0=x0, max_reassign=max_reassign,
+                          max_outer=max_outer, trust=trust, fparams=fparams)
+        if not rec.success:
+            return rec
+        chk = verify_plan(self.problem, self.project(self.bends_of(rec.x), rec.partition))
+        if not chk["violations"]:
+            return rec
+        deficit = self.problem.margin - chk["min_clearance_m"]
+        if deficit > 0:
+            fm = self.force_model
+            fp = fparams
+            if fp is None and fm.sequential:
+                fp = fm.screening_values(self.project(self.bends_of(rec.x), rec.partition),
+                                         rec.partition, strategy)
+            old = self.regions.clr
+            self.regions.clr = old + deficit + 2e-5
+            try:
+                rep = self._solve(partition, strategy, x0=rec.x, max_reassign=max_reassign,
+                                  max_outer=1, trust=trust, fparams=fp)
+            finally:
+                self.regions.clr = old
+            if rep.success:
+                chk2 = verify_plan(self.problem,
+                                   self.project(self.bends_of(rep.x), rep.partition))
+                if not chk2["violations"]:
+                    self.repairs += 1
+                    return dataclasses.replace(
+                        rep, iterations=rec.iterations + rep.iterations,
+                        solve_time_s=rec.solve_time_s + rep.solve_time_s,
+                        trials=rec.trials + rep.trials)
+                chk = chk2
+        return dataclasses.replace(rec, success=False, status="verification_failed",
+                                   violations=list(chk["violations"]))
+
+    def _solve(self, partition, strategy: str = "ES1", warm_bends=None, *, x0=None,
+               max_reassign: int = 4, max_outer: int | None = None,
+               trust: float = math.radians(1.0),
+               fparams=None) -> SolveRecord:
         """Solve for one partition and strategy.
 
         ``warm_bends`` (per-slot bends) or ``x0`` (a previous primal vector) is the

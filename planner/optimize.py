@@ -20,7 +20,7 @@ Formulation
   ``p_{k+1} = d_k + F_k offset(b_{k+1})``, ``F_{k+1} = F_k J(b_{k+1})``,
   ``d_{k+1} = p_{k+1} + L F_{k+1} e3`` with K's CasADi blocks (Taylor series
   near zero bend, so no NaN Jacobian at the straight start).
-* **Clearance.**  Three points per segment (both poles and the middle) must lie
+* **Clearance.**  Three points per segment (at 1/3, 2/3 and the distal pole) must lie
   in the free space shrunk by body radius + margin.  Each point has a fixed
   *region* (the nearest tube sample's tangent line or, past a tube end, its end
   sphere; a chamber; every obstacle's nearest face/side), written as a generic
@@ -822,9 +822,14 @@ class SimulatedForceModel(MechanicsForceModel):
         self.build_time_s = time.perf_counter() - t0
 
     def reset(self) -> None:
+        """Forget everything a previous run learnt (the model is cached per problem):
+        memo, linearisation, counters and the checkpoint verification."""
         self._cache.clear()
         self._lin = None
         self.mu = type(self).mu
+        self._resume_verified = False
+        self.stats = {"simulations": 0, "time_s": 0.0, "linearisations": 0}
+        self.__dict__.pop("use_checkpoints", None)
 
     def simulate(self, bends, partition=None, strategy=None):
         """(stage peaks (K,) mN, time-weighted mean wall force mN, Prediction) of the
@@ -861,43 +866,17 @@ class SimulatedForceModel(MechanicsForceModel):
         self._cache[key] = out
         return out[0].copy(), out[1], pred
 
-    #: linearisations by secant (Broyden) updates between two finite-difference ones
-    secant_updates = 0
-
     def set_context(self, partition, strategy) -> None:
         ctx = (tuple(int(k) for k in partition), str(strategy))
         if ctx != self._ctx:
             self._lin = None
         self._ctx = ctx
 
-    def _secant(self, b, f, m) -> None:
-        """Broyden's update of the current linearisation with the simulated value at b:
-        ``J += (df - J s) s^T / (s^T s)``, s restricted to the cycle directions (a
-        point off the equal-bend subspace is ignored)."""
-        lin = self._lin
-        if lin is None:
-            return
-        b0, f0, m0, J, g, _age = lin
-        s = b - b0
-        ss = float(s @ s)
-        if ss < 1e-14:
-            return
-        J += np.outer(f - f0 - J @ s, s) / ss
-        g += (m - m0 - g @ s) * s / ss
-
     def values(self, bends, partition, strategy):
         self.set_context(partition, strategy)
         b = np.asarray(bends, float).ravel()
         f0, m0, _ = self.simulate(b)
         K, n = self.K, self.n
-        lin = self._lin
-        if lin is not None and lin[5] < self.secant_updates:
-            # quasi-Newton: keep the (secant-updated) sensitivities, re-centre at b
-            _b, _f, _m, J, g, age = lin
-            self._lin = (b.copy(), f0, m0, J, g, age + (0 if np.array_equal(_b, b) else 1))
-            self.stats["secant_linearisations"] = self.stats.get("secant_linearisations",
-                                                                 0) + 1
-            return self._pack(f0, m0, J, g, b)
         J = np.zeros((K, n))
         g = np.zeros(n)
         j = 0
@@ -1002,7 +981,6 @@ class SimulatedForceModel(MechanicsForceModel):
         if pred.status != "ok":
             self.stats["unconverged"] = self.stats.get("unconverged", 0) + 1
             return np.full_like(f, np.inf), float("inf")
-        self._secant(b, f, m)
         return f, m
 
 
@@ -1577,11 +1555,7 @@ class ChainNLP:
             else:
                 fm.mu *= 4.0
                 delta *= 0.5
-                if getattr(fm, "secant_updates", 0):
-                    # the rejected point's simulation updated the sensitivities (secant)
-                    relin = True
-                else:
-                    fpar = np.concatenate([np.ravel(fpar)[:-1], [fm.mu]])
+                fpar = np.concatenate([np.ravel(fpar)[:-1], [fm.mu]])
                 if delta < 1e-5 or pred_red < self.tol_merit:
                     break
         p = np.concatenate([P_reg.reshape(-1, order="F"), np.ravel(fpar)])

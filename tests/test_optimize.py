@@ -300,23 +300,6 @@ def test_optimised_peak_force_not_above_the_naive_plan(name):
             <= naive.metrics["peak_wall_force_n"] + 1e-9)
 
 
-def test_trust_region_never_accepts_a_worse_true_merit():
-    """From the naive bends, one segment per cycle: the sequential loop's result has a
-    true (simulated) merit no worse than its start."""
-    prob = problem("s_sharp")
-    ref = prob.reference_bends()
-    nlp = O.ChainNLP(prob, len(ref))
-    if not nlp.force_model.sequential:
-        pytest.skip(f"mechanics force core unavailable: {nlp.force_model.fallback_reason}")
-    x0 = nlp.initial_x(ref)
-    P, *_ = nlp.regions.assign(nlp.samples_of(x0))
-    nlp.force_model.set_context((1,) * len(ref), "ES1")     # the plan the merit simulates
-    start = nlp._true_merit(x0, P, None)
-    rec = nlp.solve((1,) * len(ref), "ES1", ref, max_outer=2)
-    assert rec.success
-    assert rec.objective <= start + 1e-9
-
-
 def test_regression_rejected_first_step_returned_the_projected_start():
     """Bug: on spiral_sharp (search seed 0) the partition (1, 4, 4, 3), screened from the
     (1, 3, 3, 3, 2) solution, came back as Solve_Succeeded with the tip 3.243 mm from

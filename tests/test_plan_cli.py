@@ -123,6 +123,16 @@ def test_failed_optimisation_uses_the_search_path_explicitly(tmp_path, capsys):
     assert plan["path"]["joints"] == plan["search_path"]["joints"]
     assert all(c["segments"] == 1 for c in plan["cycles"])
     assert plan["predicted"]["tendon_only"]["mode"] == "tdcr"
+    # the paper's tendon-only baseline (centre line, one segment per cycle, as a TDCR),
+    # recomputed here from the problem alone
+    from planner import optimize as O
+    problem = load_problem(ROOT / "problems" / "c_gentle.toml")
+    th, g, cyc, _ref = O.naive_plan(problem)
+    base = O.predict(problem, th, g, cyc, mode="tdcr", record_rects=False)
+    got = plan["predicted"]["tendon_only_naive"]
+    assert got["status"] == base.status == "ok"
+    assert got["peak_mN"] == pytest.approx(1e3 * base.metrics["peak_wall_force_n"], rel=1e-9)
+    assert f"{got['peak_mN']:.1f} mN (baseline" in cap.out
 
 
 def test_failed_optimisation_with_fail_policy_writes_nothing(tmp_path, capsys):

@@ -34,7 +34,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from .. import units
-from ..errors import BadInputError, InfeasibleProblemError, SearchFailedError
+from ..errors import BadInputError, InfeasibleProblemError, JSnakeError, SearchFailedError
 
 
 @dataclass
@@ -335,9 +335,9 @@ def stage_optimize(ctx: PlanContext) -> None:
             # the paper's tendon-only baseline: the same channel driven as a plain TDCR
             # along its centre line, one segment per cycle (the plan's own cycles run
             # tendon-only steer several joints with one pull, which no TDCR would do)
-            bp = 1e3 * float(base.metrics["peak_wall_force_n"])
+            bp = float(units.n_to_mn(base.metrics["peak_wall_force_n"]))
             ctx.plan["predicted"]["tendon_only_naive"] = {
-                "peak_mN": bp, "mean_mN": 1e3 * float(base.metrics["mean_wall_force_n"]),
+                "peak_mN": bp, "mean_mN": float(units.n_to_mn(base.metrics["mean_wall_force_n"])),
                 "status": base.status,
                 "note": "the problem's centre line (reference bends), one segment per cycle, "
                         "as a tendon-only robot"}
@@ -357,7 +357,7 @@ def _tendon_only_baseline(problem, O):
         return None
     try:
         th, g, cyc, _ref = O.naive_plan(problem)
-    except Exception:  # noqa: BLE001 - a problem without reference bends has no baseline
+    except JSnakeError:          # a problem whose reference route gives no naive plan
         return None
     return O.predict(problem, th, g, cyc, mode="tdcr", record_rects=False)
 

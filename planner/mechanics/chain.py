@@ -1146,17 +1146,25 @@ class _NumericFns:
             self._sptr = self._sbuf.ctypes.data
             self._newton = (lib, fn, sr, ra)
 
-    def newton(self, z0, p, tol, max_iter):
-        """:meth:`ChainModel.solve` in the compiled driver: ``(z, max |residual|)``, or
-        None if there is no driver (yet) or it hit a singular matrix (the caller runs the
-        Python loop, which then raises as before)."""
+    def _load(self, z0, p):
+        """Copy the start and the parameters into the driver's buffers; their addresses,
+        or None if there is no compiled driver (yet)."""
         if self._pending is not None:
             self._swap()
         if self._newton is None:
             return None
         self._nz0[:] = z0
         self._np[:] = p
-        a, b, c, d, e = self._ptr
+        return self._ptr
+
+    def newton(self, z0, p, tol, max_iter):
+        """:meth:`ChainModel.solve` in the compiled driver: ``(z, max |residual|)``, or
+        None if there is no driver (yet) or it hit a singular matrix (the caller runs the
+        Python loop, which then raises as before)."""
+        ptr = self._load(z0, p)
+        if ptr is None:
+            return None
+        a, b, c, d, e = ptr
         if self._newton[1](a, b, tol, max_iter, c, d, e) != 0:
             return None
         i = self._info
@@ -1186,13 +1194,10 @@ class _NumericFns:
         float64 arrays):
         ``(z, max |residual|, report dict, displacement)``, or None (no driver yet, or a
         singular matrix: the caller takes the plain path)."""
-        if self._pending is not None:
-            self._swap()
-        if self._newton is None:
+        ptr = self._load(z0, p)
+        if ptr is None:
             return None
-        self._nz0[:] = z0
-        self._np[:] = p
-        a, b, c, d, e = self._ptr
+        a, b, c, d, e = ptr
         if self._newton[2](a, b, tol, max_iter, c, d, e, self._sptr, mj, S, tl_ptr,
                            last_x_ptr) != 0:
             return None

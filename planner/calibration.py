@@ -170,20 +170,24 @@ def cell_cost(row: dict) -> float:
     return 0.0
 
 
-def lambda_values(params, problems_dir=None) -> dict:
-    """{channel name: lambda_FTL after 4 segments} of the model (FJM mode, ES1)."""
-    from .mechanics import simulate
+def _lambda_routes(problems_dir=None):
+    """(problem, bends (n,) rad, directions (n,) rad) of the reference route of every
+    LAMBDA_CHANNELS problem that is found (missing ones are skipped)."""
     from .problem import load_problem
-    out = {}
     for name in LAMBDA_CHANNELS:
         try:
             prob = load_problem(resolve_problem(f"problems/{name}", problems_dir))
         except BadInputError:
             continue
         sb = np.asarray(prob.reference_bends(), float)
-        b, d = np.abs(sb), np.where(sb >= 0, 0.0, math.pi)
-        out[prob.name] = simulate(prob, b, d, params=params).metrics["lambda_ftl"]
-    return out
+        yield prob, np.abs(sb), np.where(sb >= 0, 0.0, math.pi)
+
+
+def lambda_values(params, problems_dir=None) -> dict:
+    """{channel name: lambda_FTL after 4 segments} of the model (FJM mode, ES1)."""
+    from .mechanics import simulate
+    return {prob.name: simulate(prob, b, d, params=params).metrics["lambda_ftl"]
+            for prob, b, d in _lambda_routes(problems_dir)}
 
 
 def lambda_cost(lams: dict) -> float:
@@ -306,20 +310,13 @@ def lambda_report(params, problems_dir=None) -> list[str]:
     follow-the-leader body (no compliance, no friction, exact steering), which shows the
     floor the rectangle silhouette and the straight advance of each new head give."""
     from .mechanics import simulate
-    from .problem import load_problem
     ideal = params.with_values(k_jammed=50.0, k_body=1e-4, steer_error=0.0,
                                fjm_friction_per_rad=0.0, fjm_offset_friction=0.0,
                                k_tendon=1e9, mu_wall=0.0, jammed_lock_fraction=0.98,
                                tendon_max_tension=1e3, fjm_channel_play=0.0)
     lines = ["", "## Shape conservation: lambda_FTL after 4 segments (Sec. V-A, Fig. 3 D)", "",
              "| channel | model | ideal FTL body | paper range |", "|---|---|---|---|"]
-    for name in ("c_gentle.toml", "s_sharp.toml", "spiral_sharp.toml"):
-        try:
-            prob = load_problem(resolve_problem(f"problems/{name}", problems_dir))
-        except BadInputError:
-            continue
-        sb = np.asarray(prob.reference_bends(), float)
-        b, d = np.abs(sb), np.where(sb >= 0, 0.0, math.pi)
+    for prob, b, d in _lambda_routes(problems_dir):
         lam = simulate(prob, b, d, params=params).metrics["lambda_ftl"]
         lam0 = simulate(prob, b, d, params=ideal).metrics["lambda_ftl"]
         lines.append(f"| {prob.name} | {lam:.3f} | {lam0:.3f} | 0.09-0.2 |")
@@ -397,8 +394,9 @@ def render_markdown(rows, params, cost, extra_lines=()) -> str:
                          + f" | {'yes' if ok else 'no'} |")
     lines += ["", "## Reading the fit", "",
               "- The objective: over the given cells, (ln((model+2)/(paper+2)) / ln 1.25)^2 "
-              "for numbers and (model / 20 mN)^2 for NT cells, each capped at a miss of a "
-              "factor 3 (M3: the S-Sharp tendon-only bottom cells, which the model cannot "
+              "for numbers and (model / 20 mN)^2 for NT cells, each capped at the cost of a "
+              "factor-3 miss (for an NT cell: a touch of ~98 mN) (M3: the S-Sharp "
+              "tendon-only bottom cells, which the model cannot "
               "reach, cost ~350 each and drowned the rest); plus the peak-force trend "
               "(`trend_cost`, Fig. 4) and lambda_FTL outside 0.09-0.2 (`lambda_cost`, "
               "Sec. V-A).  NT = a segment mean below 5 mN (assumed sensor floor).",

@@ -147,8 +147,8 @@ def test_jam_records_the_shape_at_rest_not_under_the_extension_friction():
 
 
 @pytest.mark.parametrize("deg", [10, 15])
-def test_no_cycle_by_cycle_shape_degradation_on_a_constant_curvature_channel(deg):
-    # regression (session 2): on the paper's 15 deg channel the jammed joints sat at
+def test_regression_jammed_shape_degraded_cycle_by_cycle_on_a_constant_curvature_channel(deg):
+    # regression (session 2, seen on the C-Sharp model run): the jammed joints sat at
     # 12-13 deg after 10 cycles (the steer reached 10.3 deg, the unbalanced rail friction
     # of every advance straightened the rest) and the FJM peak wall force ran away to
     # 3991 mN.  Now no bent joint ends more than 0.3 deg straighter than it was first

@@ -14,12 +14,24 @@ import time
 from pathlib import Path
 
 DESCRIPTION = """\
-Fit the uncertain parameters of the wall-force model (body and jammed-FJM stiffness, FJM
-friction, steering error, tendon coupling) to the rows of the paper's Table II that are
+Fit the uncertain parameters of the wall-force model (planner.mechanics.params.FITTED:
+body and jammed-FJM stiffness, FJM friction, steering error, paper-rig clearance, tendon
+stiffness and tension cap, jammed lock fraction) to the rows of the paper's Table II that are
 given (C-Gentle and S-Sharp; the withheld rows are never used) with a deterministic
 compass search from the built-in defaults.  Writes the versioned parameter file (default:
 the packaged planner/data/mechanics_params.json) and docs/calibration.md with the fit
 cell by cell.  --report-only re-renders the report for the current parameters."""
+
+
+def fit_version(params) -> str:
+    """Version string of a fitted parameter set: ``1.<date>-<hash>``, the hash over the
+    fitted values (``params.FITTED``), so two fits of one day never share a version."""
+    import hashlib
+
+    from ..mechanics.params import FITTED
+    vals = {n: float(getattr(params, n)) for n in FITTED}
+    digest = hashlib.sha256(json.dumps(vals, sort_keys=True).encode()).hexdigest()[:8]
+    return time.strftime("1.%Y%m%d") + "-" + digest
 
 
 def register(sub) -> None:
@@ -81,7 +93,7 @@ def run(args) -> int:
                  f"(max {args.max_evals} evaluations)")
         best, cost, hist = cal.fit(start, scenarios, FITTED, max_evals=args.max_evals,
                                    progress=progress)
-        version = time.strftime("1.%Y%m%d")
+        version = fit_version(best)
         params = best.with_values(version=version,
                                   provenance=cal.provenance(cost, hist, FITTED))
         cost, rows = cal.objective(params, scenarios)

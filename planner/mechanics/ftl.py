@@ -161,6 +161,7 @@ class FtlSimulator:
         self.records: list[StateRecord] = []
         self.max_residual = 0.0
         self.unconverged = 0
+        self.servo_unconverged = 0          # steering servo runs that hit max_iter
         self.fjms = [FjmState(i + 1, az, rest=np.zeros(self.n_path + 1))
                      for i, az in enumerate(spec.fjm_azimuths)]
         self.riding = set()      # FJM indices carried with the body (released)
@@ -925,6 +926,9 @@ class FtlSimulator:
             elif new is None:
                 new = pull + (1e-5 if h < 0 else -1e-5)
             self.tendon_pull[side] = new
+        # not converged in max_iter solves: keep the lower end of the bracket (reported in
+        # Prediction.diagnostics["servo_unconverged"]; the steer state is still solved)
+        self.servo_unconverged += 1
         if lo is not None:
             self.tendon_pull[side] = lo[0]
 

@@ -38,8 +38,9 @@ class MechanicsParams:
         the segments are fixed) -- a vented FJM slides freely in its channel, so it keeps
         only ``(1 - jammed_lock_fraction) k_jammed / stiffness_ratio``.  Fitted.
     fjm_channel_play : m, diametral play of an FJM in its channel (4.5 mm channel, 4 mm
-        FJM, Sec. II): a rail that enters a segment's channel by only ``l`` lets the
-        segment tilt freely by ``(c/2)/l - (c/2)/L`` more than a full overlap does.
+        FJM, Sec. II; fixed, not fitted): a rail that enters a segment's channel by only
+        ``l`` (m) lets the segment tilt freely by ``(c/2)/l - (c/2)/L`` rad more than a
+        full overlap does (``c`` this play, ``L`` the segment length).
     fjm_friction_base : N, sliding friction of one FJM through one straight joint passage.
     fjm_friction_per_rad : N/rad, growth of that friction with the joint bend. Fitted.
     fjm_offset_friction : N/m, friction per metre of FJM passage length (eq. 1) beyond

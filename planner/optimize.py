@@ -98,7 +98,12 @@ Formulation
   simulations of the discrete choices in forked workers (off by default: no gain
   measured on the 2-core machine); the force core's true values are memoised per
   bend vector, and a start's true merit is evaluated only when the trust-region test
-  needs it.
+  needs it.  A refinement ends when a rejected step halves the trust radius below
+  ``SimulatedForceModel.min_trust`` (fd_step / 4; measured on the 5 paper channels:
+  the same plans and peaks, 0-10 fewer full simulations per ``jsnake plan``); the
+  finite-difference resumes of one linearisation can be dealt to forked workers
+  (``SimulatedForceModel.fd_workers``, off by default: no gain measured on the shared
+  2-core machine).
 """
 
 from __future__ import annotations
@@ -806,6 +811,10 @@ class SimulatedForceModel(MechanicsForceModel):
     max_outer = 10
     #: refine the best partition from the other warm start too (search path / centre line)
     second_start = True
+    #: rad; a rejected step that halves the trust radius below this ends the refinement
+    #: (a quarter of ``fd_step``: the linearisation says nothing about steps much smaller
+    #: than its difference step, and the simulated peak is piecewise smooth at that scale)
+    min_trust = fd_step / 4.0
 
     def __init__(self, problem, mode: str = "fjm", n: int | None = None):
         t0 = time.perf_counter()
@@ -879,31 +888,130 @@ class SimulatedForceModel(MechanicsForceModel):
         K, n = self.K, self.n
         J = np.zeros((K, n))
         g = np.zeros(n)
-        j = 0
         ck = self._checkpointed(b, f0, m0)
+        jobs = []                 # (cycle c, first slot j, slots k, step h, perturbed bends)
+        j = 0
         for c, k in enumerate(self._ctx[0]):
             h = self.fd_step
             if np.max(b[j:j + k]) + h > self.lim:
                 h = -h
             bp = b.copy()
             bp[j:j + k] += h
-            if ck is not None:
-                # only cycles c.. are simulated again (the states before do not change)
-                t0 = time.perf_counter()
+            jobs.append((c, j, k, h, bp))
+            j += k
+        done: dict = {}
+        if ck is not None:
+            # only cycles c.. are simulated again (the states before do not change); the
+            # first resume of this model is verified against a full simulation, the rest
+            # may run in a forked worker (:meth:`_forked_resumes`)
+            t0 = time.perf_counter()
+            todo = list(jobs)
+            if not self._resume_verified and todo:
+                c, _j, _k, _h, bp = todo.pop(0)
                 f1, m1, ok = self._resume_checked(ck, c, bp)
-                if not ok:
-                    ck = None
+                done[c] = (f1, m1)
                 self.stats["resumed"] = self.stats.get("resumed", 0) + 1
-                self.stats["time_s"] += time.perf_counter() - t0
-            else:
-                f1, m1, _ = self.simulate(bp)
+                if not ok:
+                    ck, todo = None, []
+            if todo:
+                done.update(self._forked_resumes(ck, [(c, bp) for c, _j, _k, _h, bp in todo]))
+                self.stats["resumed"] = self.stats.get("resumed", 0) + len(todo)
+            self.stats["time_s"] += time.perf_counter() - t0
+        for c, j, k, h, bp in jobs:
+            f1, m1 = done[c] if c in done else self.simulate(bp)[:2]
             # J @ (h * indicator of the cycle) = f1 - f0, spread evenly over its slots
             J[:, j:j + k] = ((f1 - f0) / (h * k))[:, None]
             g[j:j + k] = (m1 - m0) / (h * k)
-            j += k
         self.stats["linearisations"] += 1
         self._lin = (b.copy(), f0, m0, J, g, 0)
         return self._pack(f0, m0, J, g, b)
+
+    #: processes for the finite-difference resumes of one linearisation (the calling
+    #: process + forked workers): this attribute, else ``JSNAKE_FD_WORKERS``, else 1.
+    #: The simulation is deterministic, so this changes no number (a test checks the
+    #: linearisation is identical with 1 and 2 workers), only the wall clock.  Default 1:
+    #: on the shared 2-core machine (load ~1.7) two workers gained nothing (s_sharp, one
+    #: linearisation about the reference bends, 3 interleaved repeats: 0.60-0.90 s with
+    #: 2 vs 0.60-0.85 s with 1; whole ``jsnake plan`` 9.3 s vs 8.8 s).
+    fd_workers = None
+
+    def _fd_worker_count(self) -> int:
+        import os
+        if self.fd_workers is not None:
+            return max(1, int(self.fd_workers))
+        env = os.environ.get("JSNAKE_FD_WORKERS", "")
+        if env.strip().isdigit():
+            return max(1, int(env))
+        return 1
+
+    def _forked_resumes(self, ck, todo) -> dict:
+        """{cycle c: (stage peaks (K,) mN, mean mN)} of the perturbed bends ``bp`` of each
+        ``(c, bp)`` in ``todo``, resumed from ``ck``'s checkpoints.  With more than one
+        worker (:attr:`fd_workers`) the jobs are dealt round-robin (cycle c re-simulates
+        cycles c.., so the costs fall with c) to forked children that send their results
+        back through a pipe; the calling process runs its own share meanwhile.  A child
+        that fails (or a pipe that breaks) leaves its jobs to the caller (counted in
+        ``stats["fd_worker_errors"]``); any resume error falls back to a full
+        simulation like :meth:`_resume_checked`."""
+        import os
+        import pickle
+        K = self.K
+
+        def run(share):
+            out = {}
+            for c, bp in share:
+                f1, m1, _ok = self._resume_checked(ck, c, bp)
+                out[c] = (f1, m1)
+            return out
+
+        nw = min(self._fd_worker_count(), len(todo))
+        if nw <= 1 or not hasattr(os, "fork"):
+            return run(todo)
+        shares = [todo[i::nw] for i in range(nw)]
+        kids = []
+        for share in shares[1:]:
+            r, w = os.pipe()
+            try:
+                pid = os.fork()
+            except OSError:
+                os.close(r)
+                os.close(w)
+                kids.append((None, None, share))
+                continue
+            if pid == 0:                      # child: simulate, send, exit at once
+                os.close(r)
+                code = 0
+                try:
+                    res = {}
+                    for c, bp in share:
+                        res[c] = _stage_summary(ck.resume(c, bp, self._cycles(bp)), K)
+                    data = pickle.dumps(res)
+                except BaseException:  # noqa: BLE001 - reported by the exit code
+                    data, code = b"", 1
+                try:
+                    with os.fdopen(w, "wb") as fh:
+                        fh.write(data)
+                finally:
+                    os._exit(code)
+            os.close(w)
+            kids.append((pid, r, share))
+        out = run(shares[0])
+        for pid, r, share in kids:
+            res = None
+            if pid is not None:
+                with os.fdopen(r, "rb") as fh:
+                    data = fh.read()
+                _, status = os.waitpid(pid, 0)
+                if status == 0 and data:
+                    try:
+                        res = pickle.loads(data)
+                    except Exception:  # noqa: BLE001 - re-run here, counted
+                        res = None
+            if res is None or set(res) != {c for c, _ in share}:
+                self.stats["fd_worker_errors"] = self.stats.get("fd_worker_errors", 0) + 1
+                res = run(share)
+            out.update(res)
+        return out
 
     def _pack(self, f0, m0, J, g, b):
         # the parameter layout of MechanicsForceModel.build (N; 1e3 there converts to mN)
@@ -1556,7 +1664,8 @@ class ChainNLP:
                 fm.mu *= 4.0
                 delta *= 0.5
                 fpar = np.concatenate([np.ravel(fpar)[:-1], [fm.mu]])
-                if delta < 1e-5 or pred_red < self.tol_merit:
+                if (delta < max(1e-5, float(getattr(fm, "min_trust", 0.0)))
+                        or pred_red < self.tol_merit):
                     break
         p = np.concatenate([P_reg.reshape(-1, order="F"), np.ravel(fpar)])
         out = self._eval(x=x, p=p)

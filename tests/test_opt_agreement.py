@@ -62,3 +62,38 @@ def test_trust_region_steps_are_accepted_only_when_the_simulation_improves():
     judged = [start] + [true for _model, true, _step in rec.trials]
     assert any(math.isclose(v, rec.objective, rel_tol=1e-9, abs_tol=1e-9) for v in judged)
 
+
+
+def test_refinement_ends_when_a_rejection_shrinks_the_trust_radius_below_min_trust():
+    """s_sharp, one segment per cycle, from the reference bends, with ``min_trust`` above
+    the initial radius: the first rejected trial step (acceptance rule of
+    :meth:`ChainNLP._solve`, recomputed here from the recorded model / simulated merits)
+    is the last trial -- the loop does not go on shrinking the radius.  With the default
+    ``min_trust`` (fd_step / 4) the same start makes more trials after a rejection."""
+    prob = load_problem(ROOT / "problems" / "s_sharp.toml")
+    ref = prob.reference_bends()
+    n = len(ref)
+
+    def run(min_trust):
+        nlp = O.ChainNLP(prob, n)
+        fm = nlp.force_model
+        fm.min_trust = min_trust
+        x0 = nlp.initial_x(ref)
+        P, *_ = nlp.regions.assign(nlp.samples_of(x0))
+        fm.set_context((1,) * n, "ES1")
+        start = nlp._true_merit(x0, P, None)
+        rec = nlp.solve((1,) * n, "ES1", ref, max_outer=6)
+        merit, rejected = start, []
+        for i, (pred, true, _step) in enumerate(rec.trials):
+            act, prd = merit - true, merit - pred
+            if act >= 0.1 * max(prd, 0.0) and act >= -1e-9:
+                merit = true
+            else:
+                rejected.append(i)
+        return rec, rejected
+
+    rec, rejected = run(2.0 * O.SimulatedForceModel.trust)
+    assert rec.success and rec.trials
+    assert rejected and rejected[0] == len(rec.trials) - 1, (rejected, rec.trials)
+    rec_d, rejected_d = run(O.SimulatedForceModel.min_trust)
+    assert rejected_d and rejected_d[0] < len(rec_d.trials) - 1, (rejected_d, rec_d.trials)

@@ -49,3 +49,26 @@ def test_resumed_cycles_equal_a_full_simulation(partition):
         assert mr == pytest.approx(ms, rel=1e-5, abs=1e-3)
         changed.append(float(np.max(np.abs(fs - f0))))
     assert max(changed) > 1.0, changed            # a perturbation changed the forces
+
+
+def test_forked_finite_differences_equal_the_sequential_ones():
+    """s_sharp reference bends, one segment per cycle: a linearisation whose resumes are
+    dealt to a forked worker (``fd_workers = 2``) is identical (bitwise) to the
+    sequential one, for the first linearisation of a model (its first resume verified
+    in-process) and a second one (every resume shared out)."""
+    prob = load_problem(ROOT / "problems" / "s_sharp.toml")
+    b = np.asarray(prob.reference_bends(), float)
+    part = (1,) * len(b)
+    b2 = b.copy()
+    b2[3] += 1e-3
+    out = {}
+    for w in (1, 2):
+        O._PREDICT_CACHE.clear()
+        fm = O.SimulatedForceModel(prob, "fjm", len(b))
+        fm.fd_workers = w
+        out[w] = (fm.values(b, part, "ES1"), fm.values(b2, part, "ES1"))
+        assert fm.stats["resumed"] == 2 * len(b)
+        assert "fd_worker_errors" not in fm.stats and fm.use_checkpoints
+    for a, c in zip(out[1], out[2], strict=True):
+        np.testing.assert_array_equal(a, c)
+    assert np.max(np.abs(out[1][0] - out[1][1])) > 0     # the two points differ

@@ -207,6 +207,14 @@ class TwinSettings:
         the quasi-static ring's one sample) made the bottom-ring cells worse on S-Sharp
         (tendon-only 207 / 198 / 224 mN in phases 1-3 against qs NT / 16 / 9.5): the body
         caught its edge.
+    rail_tip_play : mirror the model's M3 rail-tip dead band (a jammed FJM whose tip
+        lies inside a joint's distal segment, overlap ``w L``, holds that joint only
+        beyond ``(c/2)/(w L) - (c/2)/L``, c = ``fjm_channel_play``; applied torque,
+        docs/mechanics.md "rail tip play").  False: M2's plain spring.
+    fjm_string : the FJM channel friction as the model's M3 string (axial force
+        ``S_j`` builds up proximally; ``S_dist u_j - S_prox u_{j+1}`` at each joint,
+        jammed rails in tension while the body advances, a pushed FJM compressed).
+        False: M2's friction along the body plus the extension's capstan push.
     """
 
     timestep: float = 1.0e-3
@@ -238,6 +246,8 @@ class TwinSettings:
     nose_corner: float = 0.6
     ring_funnel_angle: float = math.radians(20.0)
     ring_exit_angle: float = math.radians(20.0)
+    rail_tip_play: bool = True
+    fjm_string: bool = True
 
     def halved(self) -> TwinSettings:
         """The same replay with half the time step (for convergence checks)."""
@@ -688,6 +698,8 @@ class TwinSim:
         self.site_tip = np.array([nid(obj.mjOBJ_SITE, f"tip{j}") for j in range(N)])
         self.body_seg = np.array([nid(obj.mjOBJ_BODY, f"seg{j}") for j in range(N)])
         self.body_roll = np.array([nid(obj.mjOBJ_BODY, f"roll{j}") for j in range(N)])
+        self.body_base = nid(obj.mjOBJ_BODY, "base")
+        self.Kt = self.Qt = self.Dt = np.zeros(N)
         self.fjms = [_Fjm(azimuth=float(az)) for az in self.spec.fjm_azimuths]
         self.n_rings = len(self.layout.ring_names)
         rr = self.spec.cap_radius + 0.5 * self.L
@@ -755,6 +767,10 @@ class TwinSim:
         N = self.N
         K = np.full(N, float(mech.k_body))
         Kq = np.zeros(N)
+        # rail tips (M3): a jammed FJM whose tip lies inside joint j's distal segment
+        # (overlap w L, 0 < w < 1) acts through a dead band (c/2)/(w L) - (c/2)/L
+        Kt, KQt, KDt = np.zeros(N), np.zeros(N), np.zeros(N)
+        half = 0.5 * float(getattr(mech, "fjm_channel_play", 0.0))
         jv = np.arange(N) + 1.0                      # slots from the head tip to joint j
         for f in self.fjms:
             if not f.inserted:
@@ -764,10 +780,21 @@ class TwinSim:
             if f.jammed and f.rail_v.size:
                 rest = np.interp(v, f.rail_v, f.rail_q, left=0.0)
                 a = float(f.set)                  # 0 -> 1 while the vacuum builds up
-                K += w * (a * mech.k_jammed + (1.0 - a) * mech.k_released)
-                Kq += w * a * mech.k_jammed * rest
+                tip = (w > 0.0) & (w < 1.0 - 1e-9) & (half > 0.0) & self.st.rail_tip_play
+                kj = w * a * mech.k_jammed
+                K += np.where(tip, 0.0, kj) + w * (1.0 - a) * mech.k_released
+                Kq += np.where(tip, 0.0, kj * rest)
+                kt = np.where(tip, kj, 0.0)
+                Kt += kt
+                KQt += kt * rest
+                KDt += kt * np.where(tip, half / np.maximum(w * self.L, 1e-9)
+                                     - half / self.L, 0.0)
             else:
                 K += w * mech.k_released
+        nz = Kt > 0.0
+        self.Kt = Kt
+        self.Qt = np.where(nz, KQt / np.where(nz, Kt, 1.0), 0.0)
+        self.Dt = np.where(nz, KDt / np.where(nz, Kt, 1.0), 0.0)
         # joints behind the entry belong to the rigid, guided stub (as in the
         # quasi-static model): locked straight
         behind = self._behind()
@@ -786,7 +813,7 @@ class TwinSim:
     def _update_damping(self) -> None:
         """Joint damping at ``damping_ratio`` of critical for the current stiffness
         (quasi-static settling), plus ``k dt`` (backward Euler, see below)."""
-        kd = self.kh.copy()
+        kd = self.kh + 2.0 * self.Kt      # the rail tips' springs (applied) count too
         dt = float(self.m.opt.timestep)
         # critical damping plus k dt: MuJoCo integrates damping implicitly but springs
         # explicitly; the extra k dt turns each spring's step into a backward-Euler one
@@ -878,6 +905,28 @@ class TwinSim:
             if self.sliders:
                 self._friction_into(self._fric)
         d.qfrc_applied[:] = self._fric
+        if np.any(self.Kt > 0.0):
+            tau = self._rail_tip_torque(self.joint_angles())
+            d.qfrc_applied[self.va] += tau
+            d.qfrc_applied[self.vb] += tau
+
+    def _rail_tip_torque(self, q) -> np.ndarray:
+        """(N,) torque (N m) of the rail tips' dead-band springs at joint bends ``q``
+        (rad): ``-dE/dq`` of ``E = 1/2 Kt (sp(x - d)^2 + sp(-x - d)^2)``, ``x = q - Qt``,
+        ``sp`` the C1 positive part (1e-3 rad), exactly the quasi-static model's term
+        (planner.mechanics.chain, docs/mechanics.md "rail tip play").  Applied to both
+        hinges of a joint (theta = a + b: virtual work tau d theta)."""
+        x = np.asarray(q, float) - self.Qt
+        eps = 1e-3
+
+        def sp(g):
+            return np.where(g <= 0, 0.0, np.where(g < eps, g * g / (2 * eps), g - eps / 2))
+
+        def spd(g):
+            return np.where(g <= 0, 0.0, np.where(g < eps, g / eps, 1.0))
+
+        gp, gm = x - self.Dt, -x - self.Dt
+        return -self.Kt * (sp(gp) * spd(gp) - sp(gm) * spd(gm))
 
     def _friction_into(self, out: np.ndarray) -> None:
         """Add the generalised forces of the FJM channel friction to ``out`` (nv,)."""
@@ -888,30 +937,42 @@ class TwinSim:
         dep = self.deployed_mask()
         rho = self.spec.fjm_radial
         r = self.spec.cap_radius
-        F = np.zeros(self.N)
-        lat = np.zeros(self.N)
-        mom = np.zeros(self.N)
+        N = self.N
+        s_d = np.zeros(N)           # coefficient of u_j (heading distal of joint j)
+        s_p = np.zeros(N)           # coefficient of u_{j+1} (heading proximal of joint j)
+        mom = np.zeros(N)
         per_joint = fjm_friction_force(self.spec, self.mech, bend)   # same for every FJM
         for i, direction in self.sliders:
             f = self.fjms[i]
             span = np.clip(jv + f.ext, 0.0, 1.0) * dep
             mag = span * self.fric_scale * per_joint
-            F += direction * mag
             mom += -rho * math.cos(f.azimuth) * direction * mag
-            if direction > 0:
-                # the pushed (vented) FJM is compressed by the friction distal of each
-                # joint (head first: the joints before j) and presses the bent joint
-                # towards the outside of its bend with P_j |q_j| (capstan), as in the
-                # quasi-static model (planner.mechanics.ftl._friction_loads)
-                comp = np.cumsum(mag) - mag
-                lat += -np.sign(q) * comp * bend
-        for j in np.nonzero((F != 0.0) | (lat != 0.0))[0]:
-            R = d.xmat[self.body_seg[j]].reshape(3, 3)
-            t = R[:, 0]
+            if self.st.fjm_string:
+                # the FJM is a string in its channel (M3, planner.mechanics.ftl.
+                # _friction_loads): the friction m_j it meets at joint j adds to its axial
+                # force proximally, S_prox = S_dist - direction m_j (tension > 0), S = 0
+                # beyond its tip (head first: the joints before j are distal); on the body
+                # at joint j: S_dist u_j - S_prox u_{j+1} (friction along the body plus
+                # the push on the channel at the bend: a compressed FJM outwards, a
+                # tensioned rail inwards)
+                dist = -direction * (np.cumsum(mag) - mag)
+                s_d += dist
+                s_p += dist - direction * mag
+            else:
+                # M2: friction along the body (u_j) only, plus the capstan push P_j |q_j|
+                # outwards during an extension
+                s_d += direction * mag
+                if direction > 0:
+                    comp = np.cumsum(mag) - mag
+                    s_d -= comp
+                    s_p -= comp
+        base_u = d.xmat[self.body_base].reshape(3, 3)[:, 0]
+        heads = d.xmat[self.body_seg].reshape(N, 3, 3)[:, :, 0]
+        for j in np.nonzero((s_d != 0.0) | (s_p != 0.0) | (mom != 0.0))[0]:
+            u_p = heads[j + 1] if j + 1 < N else base_u
             Rr = d.xmat[self.body_roll[j]].reshape(3, 3)
-            nrm = np.array([-Rr[1, 0], Rr[0, 0], 0.0])        # left normal, mid-joint heading
             contact = d.xpos[self.body_roll[j]] + r * Rr[:, 0]
-            self.mj.mj_applyFT(self.m, d, F[j] * t + lat[j] * nrm,
+            self.mj.mj_applyFT(self.m, d, s_d[j] * heads[j] - s_p[j] * u_p,
                                np.array([0.0, 0.0, mom[j]]), contact,
                                int(self.body_seg[j]), out)
 

@@ -413,3 +413,70 @@ def test_fjm_steer_servo_reaches_the_command_under_the_tension_cap(c_gentle):
     cmd = (1.0 - e) * cyc[2].bend
     assert math.degrees(abs(heads[True] - cmd)) < 0.2
     assert abs(heads[False] - cmd) > abs(heads[True] - cmd)
+
+
+# ------------------------------------------------------------------- M3 terms mirrored
+def test_rail_tip_holds_its_joint_only_beyond_the_channel_play_dead_band(c_gentle):
+    """docs/mechanics.md "rail tip play" (M3): a jammed FJM whose tip lies inside joint
+    0's distal segment (overlap 0.4 L) holds that joint only beyond the dead band
+    ``(c/2)/(0.4 L) - (c/2)/L`` (c = fjm_channel_play), with stiffness 0.4 k_jammed
+    (C1-smoothed over 1e-3 rad); a fully spanned joint keeps the plain spring."""
+    sim = twin.make_sim(c_gentle)
+    mech, L = sim.mech, sim.L
+    f = sim.fjms[0]
+    f.inserted, f.jammed, f.set, f.ext = True, True, 1.0, -0.6   # tip 0.6 slots back
+    q0 = math.radians(3.0)
+    f.rail_v, f.rail_q = np.array([-1.0, 0.0, 10.0]), np.array([0.0, q0, q0])
+    sim.update_springs()
+    half = 0.5 * mech.fjm_channel_play
+    band = half / (0.4 * L) - half / L
+    assert sim.Kt[0] == pytest.approx(0.4 * mech.k_jammed, rel=1e-12)
+    assert sim.Dt[0] == pytest.approx(band, rel=1e-12)
+    assert sim.Kt[1] == 0.0                          # joint 1: full overlap (w = 1)
+    assert sim.K[1] - sim.K[2] == pytest.approx(0.0, abs=1e-12)
+    # joint 0's linear spring has no k_jammed share (the body and the other FJMs only)
+    assert sim.K[0] < sim.K[1] - 0.5 * mech.k_jammed
+    Qt = float(sim.Qt[0])
+    q = np.full(sim.N, Qt)
+    q[0] = Qt + 0.5 * band                           # inside the band: free
+    assert sim._rail_tip_torque(q)[0] == 0.0
+    for dx in (0.01, -0.02):                         # beyond it: the spring, offset by band
+        q[0] = Qt + math.copysign(band, dx) + dx
+        expect = -sim.Kt[0] * (dx - math.copysign(0.5e-3, dx))
+        assert sim._rail_tip_torque(q)[0] == pytest.approx(expect, rel=1e-9)
+
+
+def test_fjm_string_friction_sums_to_its_axial_force_on_a_bent_body(c_gentle):
+    """docs/mechanics.md "Friction of the FJMs" (M3): a sliding FJM is a string in its
+    channel, an internal force pair: whatever the bends, the loads it puts on the body
+    sum to its axial force at the entry, ``direction * sum_j m_j`` along the base axis
+    (the base takes it).  The M2 loads (friction along each segment) do not on a bent
+    body: cos of the headings (analytic)."""
+    import mujoco
+    res = {}
+    for string in (True, False):
+        sim = twin.make_sim(c_gentle, settings=twin.TwinSettings(fjm_string=string))
+        sim.base_target = 5 * sim.L                   # joints 0..4 deployed
+        bends = np.radians([12.0, -8.0, 10.0, 6.0, 9.0])
+        sim.d.qpos[sim.qa[:5]] = 0.5 * bends
+        sim.d.qpos[sim.qb[:5]] = 0.5 * bends
+        mujoco.mj_forward(sim.m, sim.d)
+        f = sim.fjms[1]
+        f.ext = -0.5                                  # spans joint 0 by half a slot
+        sim.sliders = [(1, -1.0)]                     # a jammed rail: the body advances
+        sim.fric_scale = 1.0
+        out = np.zeros(sim.m.nv)
+        sim._friction_into(out)
+        slide = sim.m.jnt_dofadr[mujoco.mj_name2id(sim.m, mujoco.mjtObj.mjOBJ_JOINT,
+                                                   "slide")]
+        span = np.clip(np.arange(sim.N) + 1.0 + f.ext, 0.0, 1.0) * sim.deployed_mask()
+        q = sim.joint_angles()
+        mag = span * twin.fjm_friction_force(c_gentle.robot, sim.mech, np.abs(q))
+        res[string] = (float(out[slide]), -float(np.sum(mag)), mag, q)
+    got, expect, mag, q = res[True]
+    assert expect < -0.01
+    assert got == pytest.approx(expect, rel=1e-9)
+    got2, _e, mag, q = res[False]
+    heading = np.cumsum(q[::-1])[::-1]                # heading of segment j vs the entry
+    assert got2 == pytest.approx(-float(np.sum(mag * np.cos(heading))), rel=1e-9)
+    assert abs(got2 - expect) > 1e-3 * abs(expect)

@@ -42,7 +42,9 @@ The model (all SI: m, rad, N, s; see ``docs/twin.md`` for the rationale)
   captured rail interpolated at ``v`` -- so a jammed FJM that stays put in the
   world while the body slides over it (paper step 2) acts as a rail, and a joint
   jammed under-bent keeps the error.  Released FJMs and the body add springs
-  of their (low) stiffness towards straight.  Stiffness and friction are the
+  of their (low) stiffness towards straight.  A rail whose tip lies inside a
+  segment holds its joint only beyond the channel-play dead band (M3,
+  ``TwinSettings.rail_tip_play``).  Stiffness and friction are the
   quasi-static model's calibrated parameters (:func:`params_from_mechanics`).
 * **Tendons.**  The quasi-static model's law: one length-controlled tendon through
   every deployed joint, ``T = k_tendon * sp(sum_i c (l(q_i) - l(0)) + pull)``, the
@@ -55,8 +57,9 @@ The model (all SI: m, rad, N, s; see ``docs/twin.md`` for the rationale)
   advances, so the held tendon keeps bending the body (docs/mechanics.md).
 * **Walls and friction.**  Coulomb contact friction ``mu_wall`` while the base
   advances (the quasi-static model's wall friction acts only then); the FJM channel
-  friction and the extension's capstan load as the model's dead loads while an FJM
-  slides through the body.
+  friction as the model's M3 string (the axial force builds up proximally; a pushed
+  FJM is compressed, the jammed rails are in tension while the body advances) while
+  an FJM slides through the body (``TwinSettings.fjm_string``).
 * **Quasi-statics.**  Light segments, damped joints (critical, plus ``k dt``: each
   explicit spring step becomes backward Euler) and slow, smooth motions; ring
   forces are low-pass filtered (centred moving average) before aggregation with

@@ -11,11 +11,11 @@ from __future__ import annotations
 
 import argparse
 import importlib
-import os
 import sys
 
 from . import __version__
 from .errors import JSnakeError
+from .settings import env_flag
 
 #: Subcommands in the order ``jsnake --help`` lists them, with a one-line summary.
 SUBCOMMANDS: dict[str, str] = {
@@ -89,7 +89,7 @@ def main(argv: list[str] | None = None) -> int:
     if not getattr(args, "func", None):
         parser.print_help()
         return 2
-    debug = bool(os.environ.get("JSNAKE_DEBUG"))
+    debug = env_flag("JSNAKE_DEBUG")
     head = f"jsnake {args.command}: error:"
     try:
         return int(args.func(args) or 0)

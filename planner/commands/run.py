@@ -37,6 +37,7 @@ import numpy as np
 
 from .. import units
 from ..errors import BadInputError, ExecutionError, JSnakeError
+from ..settings import env_flag
 
 ROOT = Path(__file__).resolve().parents[2]
 
@@ -415,10 +416,10 @@ def run_problem(path: Path, out_root: Path, args, prog: _Progress, head: str) ->
         prog.stage(head, f"report -> {final / 'report.png'}")
     except JSnakeError as exc:
         oc.status, oc.error, oc.exit_code = "failed", exc.message, exc.exit_code
-        if os.environ.get("JSNAKE_DEBUG"):
+        if env_flag("JSNAKE_DEBUG"):
             raise
     except Exception as exc:  # noqa: BLE001 - one bad problem must not stop the others
-        if os.environ.get("JSNAKE_DEBUG"):
+        if env_flag("JSNAKE_DEBUG"):
             raise
         oc.status, oc.error, oc.exit_code = "failed", f"{type(exc).__name__}: {exc}", 1
     except BaseException:          # Ctrl-C: park this attempt's files, keep the old ones

@@ -48,6 +48,7 @@ import casadi as ca
 import numpy as np
 
 from ..fileio import atomic_write_bytes
+from ..settings import env_flag
 
 #: Axial sample positions along each segment (fraction of pole-to-pole length).
 SAMPLE_T = (0.0, 0.5, 1.0)
@@ -773,10 +774,9 @@ def assign_kernel():
         return _KERNELS[0]
     import ctypes
     import hashlib
-    import os
     import shutil
     fn = None
-    if not os.environ.get("JSNAKE_NO_JIT") and shutil.which("gcc") is not None:
+    if not env_flag("JSNAKE_NO_JIT") and shutil.which("gcc") is not None:
         h = hashlib.sha256(_ASSIGN_C.encode()).hexdigest()[:16]
         so = _cache_dir() / f"jsnake_assign_{h}.so"
         if so.exists() or _build_so(_ASSIGN_C, so):
@@ -935,9 +935,8 @@ def _jit_source(funcs, tag: str, extra: str = ""):
     """(C source, cached .so path) of CasADi functions plus the C code ``extra``, or None
     if JIT is off (``JSNAKE_NO_JIT=1``) or there is no gcc."""
     import hashlib
-    import os
     import shutil
-    if os.environ.get("JSNAKE_NO_JIT") or shutil.which("gcc") is None:
+    if env_flag("JSNAKE_NO_JIT") or shutil.which("gcc") is None:
         return None
     try:
         cg = ca.CodeGenerator(f"jsnake_{tag}.c", {"with_header": False})
@@ -1080,7 +1079,6 @@ class _NumericFns:
 
     def __init__(self, model: ChainModel):
         import hashlib
-        import os
         import threading
         tag = hashlib.sha256(repr((model.spec, model.n, model.k_contact, model.eps,
                                    model.k_limit, model.layout.size)).encode()
@@ -1102,7 +1100,7 @@ class _NumericFns:
             src, so = js
             if so.exists():
                 comp = _externals(funcs, so)
-            elif os.environ.get("JSNAKE_JIT_WAIT"):
+            elif env_flag("JSNAKE_JIT_WAIT"):
                 comp = _externals(funcs, so) if _build_so(src, so) else None
             else:
                 def work():

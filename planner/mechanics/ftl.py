@@ -20,6 +20,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from ..settings import env_flag
 from .chain import SAMPLE_T, ChainModel, smooth_pos
 
 _GENTLE = math.radians(10.0)
@@ -135,8 +136,7 @@ class FtlSimulator:
         # sample assignment) that the fast path is tested against; None: the environment
         # variable JSNAKE_MECH_REFERENCE=1 decides (so simulate() can be switched too)
         if reference is None:
-            import os
-            reference = os.environ.get("JSNAKE_MECH_REFERENCE", "") not in ("", "0")
+            reference = env_flag("JSNAKE_MECH_REFERENCE")
         self.reference = bool(reference)
         self.L = spec.segment_length
         self.path = np.asarray(signed_bends, float)

@@ -76,7 +76,7 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 
-from .errors import BadInputError, JSnakeError
+from .errors import BadInputError, ExecutionError, JSnakeError
 
 #: Install hint used in every "mujoco missing" error.
 INSTALL_HINT = "pip install jammingsnake-planner[twin]"
@@ -1696,12 +1696,17 @@ def emulator_sensor_model(problem, bends=None, directions=None, cycles=None, *,
     """Factory of the emulator's force-reading hook (``Emulator(sensor_model=...)``):
     replays the execution in the twin (or reuses ``result``) and returns a
     :class:`TwinSensors`.  Arguments as :func:`simulate`.  Raises BadInputError if the
-    twin extra is missing or the replay went unstable."""
+    twin extra is missing; ExecutionError (exit 1) if the replay went unstable or the
+    base stalled (no trustworthy readings: nothing is executed)."""
     if result is None:
         result = simulate(problem, bends, directions, cycles, mode=mode, strategy=strategy,
                           params=params, settings=settings)
-    if result.status == "unstable":
-        raise BadInputError(f"{problem.file or problem.name}: the MuJoCo replay for the "
-                            f"sensor model was unstable ({result.diagnostics.get('error')}).")
+    if result.status in ("unstable", "stalled"):
+        why = result.diagnostics.get("error") or "see the replay's diagnostics"
+        what = "was unstable" if result.status == "unstable" else "stalled"
+        raise ExecutionError(f"{problem.file or problem.name}: the MuJoCo replay for the "
+                             f"sensor model {what} ({why}); run 'jsnake simulate --engine "
+                             "mujoco' on the plan to see where, or execute without "
+                             "--sensors twin.")
     result.diagnostics.setdefault("ring_names", [cp.name for cp in problem.checkpoints])
     return TwinSensors(result, problem.robot.segment_length, problem.robot.segment_count)

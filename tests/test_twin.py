@@ -376,7 +376,8 @@ def test_full_c_gentle_replay_passes_the_protruding_ring_lips_regression(c_gentl
 
 
 def test_s_sharp_tendon_only_replay_neither_stalls_nor_saturates_regression(s_sharp):
-    """Bug (bench twin, params 1.20261214): S-Sharp tendon-only stalled -- the explicit
+    """Bug (bench twin, session-1 M2 parameters, k_jammed 0.21): S-Sharp tendon-only
+    stalled -- the explicit
     length-held tension T = k_tendon sp(x) rang between slack and its 50 N cap (the mode
     k_tendon r^2 / I is ~(1500 rad/s)^2 at a 1 ms step), the head met the 8.5 mm ring
     lips head-on, and the entry joint, locked with only 0.3 N m/rad, deployed bent

@@ -45,7 +45,7 @@ def test_execute_logs_twin_sensor_readings(tdcr_plan, tmp_path):
     assert all(set(r) == {"bottom", "middle", "top"} for r in sens)
     assert all(v >= 0.0 for r in sens for v in r.values())
     # the twin's body presses the middle ring on C-Gentle tendon-only (bench/twin.md:
-    # 22 / 72 mN in phases 2 / 3); without a sensor model the emulator reads nothing
+    # 147 / 220 mN in phases 2 / 3); without a sensor model the emulator reads nothing
     assert max(r["middle"] for r in sens) > 5.0
 
 

@@ -815,6 +815,12 @@ class SimulatedForceModel(MechanicsForceModel):
     #: (a quarter of ``fd_step``: the linearisation says nothing about steps much smaller
     #: than its difference step, and the simulated peak is piecewise smooth at that scale)
     min_trust = fd_step / 4.0
+    #: an accepted step that lowered the simulated merit by less than this fraction ends
+    #: the refinement (:meth:`ChainNLP._solve`; 1 %, set a priori, one value tried).
+    #: Measured (``jsnake plan``, 5 paper channels, after min_trust): linearisations
+    #: spiral_sharp 11 -> 8 (resumes 121 -> 88, peak 299.5 -> 299.2 mN), s_gentle 6 -> 5;
+    #: the other plans and all other peaks unchanged
+    min_rel_gain = 0.01
 
     def __init__(self, problem, mode: str = "fjm", n: int | None = None):
         t0 = time.perf_counter()
@@ -1658,6 +1664,11 @@ class ChainNLP:
                     if step > 0.9 * delta:
                         delta = min(2 * delta, self.lim)
                 if not restored and (pred_red < self.tol_merit or step < 1e-5):
+                    break
+                # a step that gained less than this fraction of the merit ends the loop
+                # (the next linearisation costs a base run + one resume per cycle)
+                if not restored and act_red < float(getattr(fm, "min_rel_gain", 0.0)) * abs(
+                        merit + act_red):
                     break
                 relin = True      # re-linearise at the accepted point (if a step follows)
             else:

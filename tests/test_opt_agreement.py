@@ -64,36 +64,60 @@ def test_trust_region_steps_are_accepted_only_when_the_simulation_improves():
 
 
 
-def test_refinement_ends_when_a_rejection_shrinks_the_trust_radius_below_min_trust():
-    """s_sharp, one segment per cycle, from the reference bends, with ``min_trust`` above
-    the initial radius: the first rejected trial step (acceptance rule of
-    :meth:`ChainNLP._solve`, recomputed here from the recorded model / simulated merits)
-    is the last trial -- the loop does not go on shrinking the radius.  With the default
-    ``min_trust`` (fd_step / 4) the same start makes more trials after a rejection."""
-    prob = load_problem(ROOT / "problems" / "s_sharp.toml")
+def _refine_trials(prob, partition=None, **attrs):
+    """One refinement of ``prob``'s reference bends (one segment per cycle, 6
+    linearisations at most) with force-model attributes ``attrs``; returns the record and
+    the indices of its accepted and rejected trial steps (the acceptance rule of
+    :meth:`ChainNLP._solve`, recomputed from the recorded model / simulated merits)."""
     ref = prob.reference_bends()
     n = len(ref)
-
-    def run(min_trust):
-        nlp = O.ChainNLP(prob, n)
-        fm = nlp.force_model
-        fm.min_trust = min_trust
-        x0 = nlp.initial_x(ref)
+    nlp = O.ChainNLP(prob, n)
+    fm = nlp.force_model
+    part = tuple(partition or (1,) * n)
+    fm.reset()
+    for k, v in attrs.items():
+        setattr(fm, k, v)
+    try:
+        x0 = nlp.initial_x(nlp.project(ref, part))
         P, *_ = nlp.regions.assign(nlp.samples_of(x0))
-        fm.set_context((1,) * n, "ES1")
-        start = nlp._true_merit(x0, P, None)
-        rec = nlp.solve((1,) * n, "ES1", ref, max_outer=6)
-        merit, rejected = start, []
-        for i, (pred, true, _step) in enumerate(rec.trials):
-            act, prd = merit - true, merit - pred
-            if act >= 0.1 * max(prd, 0.0) and act >= -1e-9:
-                merit = true
-            else:
-                rejected.append(i)
-        return rec, rejected
+        fm.set_context(part, "ES1")
+        merit = nlp._true_merit(x0, P, None, part)
+        rec = nlp.solve(part, "ES1", ref, max_outer=6)
+    finally:        # the force model is cached per problem: back to the class defaults
+        for k in attrs:
+            fm.__dict__.pop(k, None)
+    accepted, rejected = [], []
+    for i, (pred, true, _step) in enumerate(rec.trials):
+        act, prd = merit - true, merit - pred
+        if act >= 0.1 * max(prd, 0.0) and act >= -1e-9:
+            merit = true
+            accepted.append(i)
+        else:
+            rejected.append(i)
+    return rec, accepted, rejected
 
-    rec, rejected = run(2.0 * O.SimulatedForceModel.trust)
+
+def test_refinement_ends_when_a_rejection_shrinks_the_trust_radius_below_min_trust():
+    """s_sharp reference start, ``min_trust`` above the initial radius: the first rejected
+    trial step is the last trial (the loop does not go on shrinking the radius).  With
+    the defaults the same start makes more trials after a rejection."""
+    prob = load_problem(ROOT / "problems" / "s_sharp.toml")
+    rec, _acc, rejected = _refine_trials(prob, min_trust=2.0 * O.SimulatedForceModel.trust,
+                                         min_rel_gain=0.0)
     assert rec.success and rec.trials
     assert rejected and rejected[0] == len(rec.trials) - 1, (rejected, rec.trials)
-    rec_d, rejected_d = run(O.SimulatedForceModel.min_trust)
+    rec_d, _acc_d, rejected_d = _refine_trials(prob)
     assert rejected_d and rejected_d[0] < len(rec_d.trials) - 1, (rejected_d, rec_d.trials)
+
+
+def test_refinement_ends_after_a_step_below_min_rel_gain():
+    """s_sharp reference start, cycles (1, 2, 1, ...), ``min_rel_gain`` = 1 (every step
+    gains less than the whole merit): the first accepted step after the restoration is
+    the last trial."""
+    prob = load_problem(ROOT / "problems" / "s_sharp.toml")
+    part = (1, 2) + (1,) * 9
+    rec, accepted, _rej = _refine_trials(prob, part, min_rel_gain=1.0)
+    # trial 0 restores feasibility (the start projected onto the partition is not
+    # feasible: accepted whatever its gain); the next accepted step is the last trial
+    later = [i for i in accepted if i > 0]
+    assert rec.success and later == [len(rec.trials) - 1], (accepted, rec.trials)

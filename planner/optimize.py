@@ -55,8 +55,9 @@ Formulation
   point) and ranks the partitions with Spearman 0.00-0.87, because the simulated
   force is carried by states it does not model (advance sub-steps along the
   interpolated rails, the steer's under-bend, the extension friction).  Cost: per
-  linearisation one base run and one partial run per cycle; 55-72 full simulations
-  (~0.1-0.15 s each for 12 slots) and ~70 partial ones per optimisation.
+  linearisation one base run and one partial run per cycle; 55-76 full simulations
+  (~0.05-0.1 s each for 12 slots) and 10-88 partial ones per optimisation
+  (``bench/plan.md``, after ``min_trust`` / ``min_rel_gain``).
   3D problems (the mechanics model is planar) use :class:`ClearanceForceModel`,
   a smooth wall-proximity stand-in, and say so in the plan.
 * **Discrete choices**: candidate partitions from a segmented-least-squares DP over

@@ -25,6 +25,7 @@ from .chain import SAMPLE_T, ChainModel, smooth_pos
 
 _GENTLE = math.radians(10.0)
 _SERVO_TOL = 1e-11   # rad, head angle tolerance of the steering servo
+_SERVO_CAP_TOL = 1e-7  # relative tension tolerance when the servo stops at the cap (0.3 uN at 3 N)
 _MODEL_CACHE: dict = {}
 
 
@@ -895,7 +896,7 @@ class FtlSimulator:
             h_cap, h_ang = T / tmax - 1.0, sgn * (head - cmd) / scale
             h = max(h_cap, h_ang)
             pull = float(self.tendon_pull[side])
-            if abs(h) <= (tol / scale if h_ang >= h_cap else 1e-10):
+            if abs(h) <= (tol / scale if h_ang >= h_cap else _SERVO_CAP_TOL):
                 return
             if T <= 1e-9 and h_ang > 0:
                 # the head is already past the command with the tendon slack (walls bend

@@ -150,6 +150,24 @@ def check_input_file(path, what: str, *, hint: str = "", error=BadInputError,
     return path
 
 
+def json_safe(o):
+    """JSON-safe copy of ``o`` for strict JSON output: dict keys -> str, tuples -> lists,
+    numpy arrays and scalars -> Python, NaN/inf -> None."""
+    import numpy as np
+
+    if isinstance(o, dict):
+        return {str(k): json_safe(v) for k, v in o.items()}
+    if isinstance(o, (list, tuple)):
+        return [json_safe(v) for v in o]
+    if isinstance(o, np.ndarray):
+        return json_safe(o.tolist())
+    if isinstance(o, np.generic):
+        o = o.item()
+    if isinstance(o, float) and not math.isfinite(o):
+        return None
+    return o
+
+
 def non_finite_field(data, prefix: str = "") -> str | None:
     """The dotted path of the first NaN/inf number in a JSON-like value, or None."""
     if isinstance(data, float) and not math.isfinite(data):

@@ -29,7 +29,7 @@ import math
 from pathlib import Path
 
 from .errors import PlanFileError
-from .fileio import atomic_write_text
+from .fileio import atomic_write_text, json_safe
 
 FORMAT = "jsnake-plan/1"
 
@@ -292,7 +292,7 @@ def plan_add_optimized(plan: dict, problem, result, *, schedule=None, duration_s
         pred = {"status": "unavailable", "mode": result.mode, "strategy": result.strategy,
                 "forces_mN": None, "metrics": {},
                 "note": "the mechanics model cannot simulate this problem (it is planar)"}
-    pred["objective"] = _finite({k: float(v) for k, v in result.objective.items()})
+    pred["objective"] = json_safe({k: float(v) for k, v in result.objective.items()})
     pred["force_model"] = result.solver.get("force_model")
     if tendon_only is not None:
         pred["tendon_only"] = dict(tendon_only.to_json())
@@ -301,35 +301,18 @@ def plan_add_optimized(plan: dict, problem, result, *, schedule=None, duration_s
     both = {"fjm": result.predicted if result.mode == "fjm" else fjm,
             "tendon_only": result.predicted if result.mode == "tdcr" else tendon_only}
     if all(v is not None for v in both.values()):
-        pred["compare"] = _finite({
+        pred["compare"] = json_safe({
             f"{k}_{m}_mN": 1e3 * float(v.metrics[f"{m}_wall_force_n"])
             for k, v in both.items() for m in ("peak", "mean")})
     plan["predicted"] = pred
     if schedule is not None:
         plan_add_schedule(plan, schedule, duration_s)
-    sol = _finite({k: v for k, v in result.solver.items()})
+    sol = json_safe({k: v for k, v in result.solver.items()})
     sol["partition"] = [int(k) for k in result.partition]
     sol["result"] = result.status
     sol["plan_source"] = path["source"]
     plan.setdefault("solver", {})["optimize"] = sol
     return plan
-
-
-def _finite(o):
-    """JSON-safe copy: tuples -> lists, numpy -> Python, NaN/inf -> None."""
-    import numpy as np
-
-    if isinstance(o, dict):
-        return {str(k): _finite(v) for k, v in o.items()}
-    if isinstance(o, (list, tuple)):
-        return [_finite(v) for v in o]
-    if isinstance(o, np.ndarray):
-        return _finite(o.tolist())
-    if isinstance(o, np.generic):
-        o = o.item()
-    if isinstance(o, float) and not math.isfinite(o):
-        return None
-    return o
 
 
 def plan_add_schedule(plan: dict, schedule, duration_s: float) -> dict:

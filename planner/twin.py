@@ -77,6 +77,7 @@ from dataclasses import dataclass, field, replace
 import numpy as np
 
 from .errors import BadInputError, ExecutionError, JSnakeError
+from .fileio import json_safe
 
 #: Install hint used in every "mujoco missing" error.
 INSTALL_HINT = "pip install jammingsnake-planner[twin]"
@@ -1457,24 +1458,11 @@ class TwinResult:
     def to_json(self) -> dict:
         """The ``jsnake simulate --json`` shape (as the quasi-static Prediction, plus
         ``engine`` and timings)."""
-        mets = {k: (None if isinstance(v, float) and not math.isfinite(v) else v)
-                for k, v in self.metrics.items()}
         return {"engine": "mujoco", "status": self.status, "mode": self.mode,
-                "strategy": self.strategy, "forces_mN": self.forces_mn(), "metrics": mets,
+                "strategy": self.strategy, "forces_mN": self.forces_mn(),
+                "metrics": json_safe(self.metrics),
                 "timings_s": {k: round(v, 3) for k, v in self.timings.items()},
-                "diagnostics": _jsonable(self.diagnostics)}
-
-
-def _jsonable(x):
-    if isinstance(x, dict):
-        return {str(k): _jsonable(v) for k, v in x.items()}
-    if isinstance(x, (list, tuple)):
-        return [_jsonable(v) for v in x]
-    if isinstance(x, np.ndarray):
-        return _jsonable(x.tolist())
-    if isinstance(x, (np.floating, np.integer, np.bool_)):
-        return x.item()
-    return x
+                "diagnostics": json_safe(self.diagnostics)}
 
 
 def make_sim(problem, params: TwinParams | None = None, settings: TwinSettings | None = None,

@@ -121,6 +121,7 @@ import numpy as np
 from . import kinematics as kin
 from .errors import BadInputError, SolveFailedError
 from .schedule import Cycle, estimate_duration
+from .settings import env_int
 
 #: FJM extension strategies (paper Sec. V-B): ESk = FJM k first, the rest in
 #: increasing index order (the paper's "CW order"; its numbering is not given).
@@ -943,13 +944,9 @@ class SimulatedForceModel(MechanicsForceModel):
     fd_workers = None
 
     def _fd_worker_count(self) -> int:
-        import os
         if self.fd_workers is not None:
             return max(1, int(self.fd_workers))
-        env = os.environ.get("JSNAKE_FD_WORKERS", "")
-        if env.strip().isdigit():
-            return max(1, int(env))
-        return 1
+        return max(1, env_int("JSNAKE_FD_WORKERS", 1))
 
     def _forked_resumes(self, ck, todo) -> dict:
         """{cycle c: (stage peaks (K,) mN, mean mN)} of the perturbed bends ``bp`` of each
@@ -2283,10 +2280,8 @@ class SimPool:
 
     def __init__(self, workers: int | None = None):
         import multiprocessing as mp
-        import os
         if workers is None:
-            env = os.environ.get("JSNAKE_SIM_WORKERS", "")
-            workers = int(env) if env.strip().isdigit() else 1
+            workers = env_int("JSNAKE_SIM_WORKERS", 1)
         self.workers = int(workers)
         self.pool = None
         self.pending: dict = {}

@@ -189,11 +189,10 @@ class FtlSimulator:
 
     # ------------------------------------------------------------------ params
     def _static_params(self):
-        m, sl, p = self.model, self.sl, self.model.empty_params()
+        sl, p = self.sl, self.model.empty_params()
         e = self.env.entry
         p[sl["base"]] = [e[0], e[1], e[2]]
         p[sl["weight"]] = self.params.segment_mass * self.env.gravity
-        del m
         return p
 
     def _joint_world(self):

@@ -419,9 +419,438 @@ def render_markdown(rows, params, cost, extra_lines=()) -> str:
               "straight head presses the top ring in phase III.",
               "- The compass search from the built-in defaults is local: the objective is "
               "rugged (contact switches), and the S-Sharp ES cells move by a factor 5 "
-              "between neighbouring stiffnesses."]
+              "between neighbouring stiffnesses.",
+              "- How the cells depend on the rig unknowns the paper does not give (ring "
+              "positions, the pathway between the rings, the vented stiffness): "
+              "docs/rig-sensitivity.md (`jsnake calibrate --sensitivity`; a study, nothing "
+              "refitted)."]
     lines += ["", "## Summary", "",
               f"- numeric cells within ±1 sd: {n_sd} / {n_num}",
               f"- numeric cells within a factor 1.5: {n_15} / {n_num}",
               f"- no-touch cells reproduced: {n_nt_ok} / {n_nt}", *extra_lines, ""]
     return "\n".join(lines)
+
+
+# ----------------------------------------------------------------- rig sensitivity study
+#
+# The paper gives no drawing of its test rig (Sec. V-B: three 20 mm rings "at the
+# beginning, middle, and end of the pathway"); the problem files are a reconstruction
+# (problems/c_gentle.toml, s_sharp.toml).  The study below varies the rig unknowns one at
+# a time, in memory, on copies of the two given scenarios, with every other parameter at
+# its calibrated value, and counts the cells the model then reproduces.  It is a study,
+# not a refit: nothing it computes is written to the parameters or the problem files.
+
+
+def scenario_variant(scenario: Scenario, ring_s_mm: dict | None = None) -> Scenario:
+    """A copy of ``scenario`` whose checkpoint rings sit at route arc lengths
+    ``ring_s_mm`` ({ring name: s in mm}, the problem file's ``s_mm``); the problem file
+    is re-read and rebuilt in memory (``problem_from_dict``), never written."""
+    import copy
+    import tomllib
+
+    from .problem import problem_from_dict
+    if not ring_s_mm:
+        return scenario
+    src = Path(scenario.problem.file)
+    data = copy.deepcopy(tomllib.loads(src.read_text(encoding="utf-8")))
+    names = {cp.get("name") for cp in data.get("checkpoint", [])}
+    unknown = set(ring_s_mm) - names
+    if unknown:
+        raise BadInputError(f"{src}: no checkpoint named {sorted(unknown)} to move (the "
+                            f"problem has {sorted(names)}).")
+    for cp in data["checkpoint"]:
+        if cp["name"] in ring_s_mm:
+            cp["s_mm"] = float(ring_s_mm[cp["name"]])
+    prob = problem_from_dict(data, file=f"{src} (in-memory variant)", base_dir=src.parent)
+    return Scenario(scenario.name, prob, scenario.bends, scenario.directions,
+                    scenario.cells, scenario.problems_dir)
+
+
+def ring_s_mm(scenario: Scenario) -> dict:
+    """{ring name: route arc length in mm} of a scenario's checkpoints."""
+    return {cp.name: float(units.m_to_mm(cp.s)) for cp in scenario.problem.checkpoints}
+
+
+@dataclass(frozen=True)
+class Unknown:
+    """One rig unknown of the sensitivity study: ``key`` (short name), ``label`` (what it
+    is, with unit), ``values`` (in the label's unit), ``kind`` "ring" (``ring`` names the
+    checkpoint; values are offsets in mm from the problem file's s_mm, or absolute s_mm
+    with ``absolute``) or "param" (``param`` names a MechanicsParams field; ``scale`` maps
+    a value to SI)."""
+
+    key: str
+    label: str
+    values: tuple
+    kind: str
+    ring: str = ""
+    param: str = ""
+    scale: float = 1.0
+    absolute: bool = False
+    source: str = ""
+
+
+#: The rig unknowns the study varies (docs/rig-sensitivity.md).
+UNKNOWNS = (
+    Unknown("bottom_ring", "bottom ring: distance from the entry s_mm (mm)",
+            (7.5, 15.0, 22.5, 30.0, 37.5, 45.0), "ring", ring="bottom", absolute=True,
+            source="Sec. V-B: 'at the beginning ... of the pathway'; problem files: 15 mm"),
+    Unknown("middle_ring", "middle ring: offset from the problem file's s_mm (mm)",
+            (-15.0, -7.5, 0.0, 7.5, 15.0), "ring", ring="middle",
+            source="Sec. V-B: 'middle'; problem files: half the route"),
+    Unknown("top_ring", "top ring: offset from the problem file's s_mm (mm)",
+            (-15.0, -7.5, 0.0, 7.5, 15.0), "ring", ring="top",
+            source="Sec. V-B: 'end of the pathway'; problem files: one segment before the "
+                   "end"),
+    Unknown("clearance", "pathway clearance beyond the rings, `paper_rig_clearance` (mm)",
+            (0.5, 1.0, 2.0, 3.0, 4.2, 6.0, 8.0, 12.0), "param", param="paper_rig_clearance",
+            scale=1e-3, source="not in the paper; fitted 4.2 mm"),
+    Unknown("lock_fraction", "vented stiffness: `jammed_lock_fraction` (-)",
+            (0.0, 0.15, 0.3, 0.5, 0.7, 0.85, 0.95), "param", param="jammed_lock_fraction",
+            source="Sec. IV-A 3400 % is the FJM's own ratio; fitted 0.3"),
+    Unknown("k_body", "vented stiffness: `k_body` (mN m/rad)",
+            (0.1, 0.2, 0.5, 1.0, 2.0, 5.0, 10.0, 20.0), "param", param="k_body",
+            scale=1e-3, source="not in the paper; fitted 0.2 mN m/rad (the search's lower "
+                               "bound)"),
+)
+
+
+def _count(rows) -> dict:
+    """Cell counts of :func:`compare` rows: within 1 sd, within x1.5 (numeric cells), NT
+    cells reproduced."""
+    out = {"n_num": 0, "sd": 0, "x15": 0, "n_nt": 0, "nt": 0}
+    for r in rows:
+        if isinstance(r["paper"], dict):
+            out["n_num"] += 1
+            out["sd"] += bool(r["within_sd"])
+            out["x15"] += r["ratio"] is not None and 1 / 1.5 <= r["ratio"] <= 1.5
+        elif r["paper"] == "NT":
+            out["n_nt"] += 1
+            out["nt"] += bool(r["within_sd"])
+    return out
+
+
+def _variant_inputs(unk: Unknown, value, params, scenarios):
+    """(params, scenarios) of one value of an unknown (in memory)."""
+    if unk.kind == "param":
+        return params.with_values(**{unk.param: float(value) * unk.scale}), scenarios
+    out = []
+    for sc in scenarios:
+        base = ring_s_mm(sc)[unk.ring]
+        s = float(value) if unk.absolute else base + float(value)
+        # a ring must lie on the route: clipped half its thickness inside either end
+        route = float(units.m_to_mm(sc.problem.route_length))
+        half = max(float(units.m_to_mm(cp.thickness)) for cp in sc.problem.checkpoints) / 2
+        s = min(max(s, half), route - half)
+        out.append(scenario_variant(sc, {unk.ring: s}))
+    return params, out
+
+
+def sensitivity_study(params, scenarios, unknowns=UNKNOWNS, progress=None) -> list[dict]:
+    """Run every value of every unknown on both given scenarios (all five columns).
+
+    Returns one dict per (unknown, value): ``key``, ``value``, ``rows`` (the
+    :func:`compare` rows of both scenarios, mN), ``counts`` (:func:`_count`), ``peaks``
+    {scenario: {column: mN}}, ``lambda`` {channel: lambda_FTL} (parameter unknowns only:
+    the ring positions do not change the shape), ``ring_s_mm`` {scenario: {ring: mm}} and
+    ``unconverged`` (states that did not converge, summed)."""
+    from .mechanics import simulate
+    out = []
+    for unk in unknowns:
+        for value in unk.values:
+            p, scs = _variant_inputs(unk, value, params, scenarios)
+            rows, peaks, unconv = [], {}, 0
+            for sc in scs:
+                tab = {}
+                for col in COLUMNS:
+                    mode = "tdcr" if col == "Tendon" else "fjm"
+                    pred = simulate(sc.problem, sc.bends, sc.directions, mode=mode,
+                                    strategy=None if mode == "tdcr" else col, params=p,
+                                    record_rects=False)
+                    tab[col] = pred.forces
+                    peaks.setdefault(sc.name, {})[col] = float(
+                        units.n_to_mn(pred.metrics["peak_wall_force_n"]))
+                    unconv += int(pred.diagnostics.get("unconverged_states", 0))
+                rows += compare(sc, tab)
+            lam = lambda_values(p, scenarios[0].problems_dir) if unk.kind == "param" else {}
+            rec = {"key": unk.key, "value": value, "rows": rows, "counts": _count(rows),
+                   "peaks": peaks, "lambda": lam, "unconverged": unconv,
+                   "ring_s_mm": {sc.name: ring_s_mm(sc) for sc in scs}}
+            out.append(rec)
+            if progress:
+                c = rec["counts"]
+                progress(f"{unk.key} = {value:g}: {c['sd']}/{c['n_num']} within 1 sd, "
+                         f"{c['x15']}/{c['n_num']} within x1.5, NT {c['nt']}/{c['n_nt']}")
+    return out
+
+
+def _groups(scenario_name: str, rows) -> list[tuple]:
+    """(checkpoint, phase) groups of a scenario that hold a numeric paper cell, in table
+    order."""
+    seen = []
+    for r in rows:
+        if r["scenario"] == scenario_name and isinstance(r["paper"], dict):
+            g = (r["checkpoint"], r["phase"])
+            if g not in seen:
+                seen.append(g)
+    return seen
+
+
+def _group_text(rows, sc, cp, ph, key) -> str:
+    """'T <tendon> / ES <min>-<max>' of one group (key "paper" or "model_mN")."""
+    sel = {r["column"]: r for r in rows
+           if r["scenario"] == sc and r["checkpoint"] == cp and r["phase"] == ph}
+
+    def one(r):
+        v = r[key]
+        if key == "paper":
+            return (f"{v['mean_mN']:.0f}±{v['sd_mN']:.0f}" if isinstance(v, dict) else str(v))
+        s = _fmt_model(v)
+        if isinstance(r["paper"], dict):
+            s += "*" if r["within_sd"] else ""
+        elif r["paper"] == "NT" and v:
+            s += "!"
+        return s
+
+    t = one(sel["Tendon"])
+    es = [one(sel[c]) for c in COLUMNS[1:]]
+    if key == "paper" and isinstance(sel["ES1"]["paper"], dict):
+        ms = [sel[c]["paper"]["mean_mN"] for c in COLUMNS[1:]]
+        es_txt = f"{min(ms):.0f}-{max(ms):.0f}"
+    else:
+        es_txt = es[0] if len(set(es)) == 1 else f"{es[0]}/{es[1]}/{es[2]}/{es[3]}"
+    return f"T {t} · ES {es_txt}"
+
+
+def _nt_misses(rows) -> str:
+    """The NT cells the model touches: 'C-Gentle top III: T 234, ES 133-143'."""
+    by = {}
+    for r in rows:
+        if r["paper"] == "NT" and r["model_mN"]:
+            by.setdefault((r["scenario"], r["checkpoint"], r["phase"]), {})[r["column"]] = \
+                r["model_mN"]
+    parts = []
+    for (sc, cp, ph), cols in by.items():
+        t = cols.pop("Tendon", None)
+        txt = f"{sc.split('-')[0][0]}-{sc.split('-')[1][:2]} {cp} {ph[-1]}:"
+        if t is not None:
+            txt += f" T {t:.0f}"
+        if cols:
+            txt += f" ES {min(cols.values()):.0f}-{max(cols.values()):.0f} ({len(cols)})"
+        parts.append(txt)
+    return "; ".join(parts) if parts else "none"
+
+
+def _decides(recs) -> list[str]:
+    """The cells whose verdict (within 1 sd / NT reproduced) changes over an unknown's
+    range: 'S-Sharp bottom I Tendon (NT .. 133)'."""
+    cells = {}
+    for rec in recs:
+        for r in rec["rows"]:
+            if r["paper"] == "--":
+                continue
+            k = (r["scenario"], r["checkpoint"], r["phase"], r["column"])
+            cells.setdefault(k, []).append((bool(r["within_sd"]), r["model_mN"] or 0.0))
+    out = []
+    for (sc, cp, ph, col), vals in cells.items():
+        if len({ok for ok, _ in vals}) > 1:
+            lo, hi = min(v for _, v in vals), max(v for _, v in vals)
+            out.append(f"{sc} {cp} {ph[-1]} {col} ({_fmt_model(lo)} .. {_fmt_model(hi)} mN)")
+    return out
+
+
+def render_sensitivity(study, params, unknowns=UNKNOWNS, seconds: float | None = None,
+                       grid_rows=()) -> str:
+    """docs/rig-sensitivity.md: one table per unknown (cells within 1 sd / x1.5 / NT and
+    the numeric groups of both scenarios), the cells each unknown decides."""
+    scen = list(dict.fromkeys(r["scenario"] for rec in study for r in rec["rows"]))
+    first = study[0]["rows"]
+    lines = ["# Rig sensitivity of the fitted wall-force model", "",
+             "Generated by `jsnake calibrate --sensitivity` (do not edit by hand).  The paper "
+             "gives no drawing of its test rig (Sec. V-B: three 20 mm force rings \"at the "
+             "beginning, middle, and end of the pathway\"; no distance from the actuator, no "
+             "pathway between the rings); the problem files are a reconstruction.  Each "
+             "table varies one rig unknown on in-memory copies of the two given scenarios "
+             "(C-Gentle, S-Sharp; the withheld rows are never used), every other parameter "
+             f"at its calibrated value (parameters version `{params.version}`).  This is a "
+             "study, not a refit: nothing here changes the shipped parameters or problem "
+             "files, and no value in it is adopted without a measurement.", "",
+             "Columns: counts over the given cells (20 numeric, 40 NT); then per "
+             "checkpoint/phase with a numeric paper cell: `T` tendon-only, `ES` ES1..ES4 "
+             "(one number if all four agree), in mN; `*` = within the paper's 1 sd, `NT` = "
+             "no touch (segment mean < 5 mN); `NT misses` = the paper's NT cells the model "
+             "touches (`!`), with the forces.  `peak` = the largest contact force of any "
+             "state (the optimiser's objective), tendon-only vs the largest ES column.", ""]
+    hdr = ["value", "1 sd", "x1.5", "NT"]
+    paper_row = ["paper", "", "", ""]
+    groups = []
+    for sc in scen:
+        for cp, ph in _groups(sc, first):
+            groups.append((sc, cp, ph))
+            hdr.append(f"{sc} {cp} {ph[-1]}")
+            paper_row.append(_group_text(first, sc, cp, ph, "paper"))
+    hdr += ["NT misses", "peak T / max ES (C · S)"]
+    paper_row += ["", ""]
+    by_key = {}
+    for rec in study:
+        by_key.setdefault(rec["key"], []).append(rec)
+    for unk in unknowns:
+        recs = by_key.get(unk.key, [])
+        if not recs:
+            continue
+        lam_cols = sorted(recs[0]["lambda"]) if recs[0]["lambda"] else []
+        h = hdr + [f"λ {c}" for c in lam_cols]
+        lines += [f"## {unk.label}", "", f"Source of the shipped value: {unk.source}.", "",
+                  "| " + " | ".join(h) + " |", "|" + "---|" * len(h),
+                  "| " + " | ".join(paper_row + ["0.09-0.2"] * len(lam_cols)) + " |"]
+        for rec in recs:
+            c = rec["counts"]
+            val = f"{rec['value']:g}"
+            if unk.kind == "ring":
+                ss = sorted({f"{v[unk.ring]:.1f}" for v in rec["ring_s_mm"].values()})
+                val += f" (s = {' / '.join(ss)} mm)" if not unk.absolute else ""
+            elif unk.param in ("jammed_lock_fraction", "k_body"):
+                pv = params.with_values(**{unk.param: float(rec["value"]) * unk.scale})
+                kv = pv.k_body + 4 * pv.k_released
+                val += f" (vented body {kv * 1e3:.1f} mN m/rad)"
+            if rec["unconverged"]:
+                val += f" [{rec['unconverged']} unconverged states]"
+            cells = [_group_text(rec["rows"], sc, cp, ph, "model_mN") for sc, cp, ph in groups]
+            pk = []
+            for sc in scen:
+                v = rec["peaks"].get(sc, {})
+                if v:
+                    pk.append(f"{v['Tendon']:.0f} / {max(v[k] for k in COLUMNS[1:]):.0f}")
+            row = [val, f"{c['sd']}/{c['n_num']}", f"{c['x15']}/{c['n_num']}",
+                   f"{c['nt']}/{c['n_nt']}", *cells, _nt_misses(rec["rows"]), " · ".join(pk)]
+            row += [f"{rec['lambda'][k]:.3f}" for k in lam_cols]
+            lines.append("| " + " | ".join(row) + " |")
+        dec = _decides(recs)
+        lines += ["", "Cells whose verdict changes over this range: "
+                  + ("; ".join(dec) if dec else "none") + ".", ""]
+    lines += render_tendon_grid(list(grid_rows))
+    lines += _lab_summary(study, unknowns)
+    if seconds is not None:
+        lines += [f"Run time: {seconds:.0f} s ({len(study)} variants x 10 simulations"
+                  + (f", {len(grid_rows)} tendon-only combinations x 2" if grid_rows else "")
+                  + ").", ""]
+    lines += ["Reproduce: `uv run jsnake calibrate --sensitivity` (deterministic; writes this "
+              "file only).", ""]
+    return "\n".join(lines)
+
+
+#: Tendon-only grid of the study: the unknowns that move the tendon-only cells most,
+#: combined (bottom ring s_mm in mm, pathway clearance in mm, jammed_lock_fraction).
+TENDON_GRID = {"bottom_ring": (15.0, 22.5, 30.0, 37.5),
+               "clearance": (2.0, 4.2, 6.0, 8.0),
+               "lock_fraction": (0.0, 0.3, 0.5, 0.7, 0.85)}
+
+
+def tendon_grid_study(params, scenarios, grid=None, progress=None) -> list[dict]:
+    """Tendon-only cells (both scenarios) over the product of ``grid`` (default
+    :data:`TENDON_GRID`): bottom ring position x pathway clearance x vented stiffness.
+
+    Returns one dict per combination: ``bottom_ring`` (mm), ``clearance`` (mm),
+    ``lock_fraction``, ``rows`` (the :func:`compare` rows of the Tendon column only) and
+    ``counts`` (:func:`_count` of those rows)."""
+    from .mechanics import simulate
+    grid = grid or TENDON_GRID
+    out = []
+    for sb in grid["bottom_ring"]:
+        scs = [scenario_variant(sc, {"bottom": sb}) for sc in scenarios]
+        for cl in grid["clearance"]:
+            for lock in grid["lock_fraction"]:
+                p = params.with_values(paper_rig_clearance=cl * 1e-3,
+                                       jammed_lock_fraction=lock)
+                rows = []
+                for sc in scs:
+                    pred = simulate(sc.problem, sc.bends, sc.directions, mode="tdcr",
+                                    strategy=None, params=p, record_rects=False)
+                    tab = {c: pred.forces for c in COLUMNS}
+                    rows += [r for r in compare(sc, tab) if r["column"] == "Tendon"]
+                out.append({"bottom_ring": sb, "clearance": cl, "lock_fraction": lock,
+                            "rows": rows, "counts": _count(rows)})
+        if progress:
+            progress(f"tendon-only grid: bottom ring at {sb:g} mm done")
+    return out
+
+
+def _tendon_cells_text(rows) -> str:
+    parts = []
+    for r in rows:
+        if isinstance(r["paper"], dict) or (r["paper"] == "NT" and r["model_mN"]):
+            sc = r["scenario"].split("-")
+            tag = f"{sc[0][0]}{sc[1][0]} {r['checkpoint']} {r['phase'][-1]}"
+            mark = "*" if r["within_sd"] else ("!" if r["paper"] == "NT" else "")
+            parts.append(f"{tag} {_fmt_model(r['model_mN'])}{mark}")
+    return ", ".join(parts)
+
+
+def render_tendon_grid(grid_rows) -> list[str]:
+    """Markdown lines of :func:`tendon_grid_study`: per (bottom ring, clearance) and vented
+    stiffness, the tendon-only numeric cells within 1 sd / x1.5 and the NT cells kept;
+    then the best combinations with their cells."""
+    if not grid_rows:
+        return []
+    locks = sorted({g["lock_fraction"] for g in grid_rows})
+    c0 = grid_rows[0]["counts"]
+    lines = ["## Tendon-only cells over bottom ring x clearance x vented stiffness", "",
+             f"Tendon column only ({c0['n_num']} numeric cells: S-Sharp bottom I-III, middle "
+             f"II-III, top III; C-Gentle middle II-III; {c0['n_nt']} NT cells).  Each entry: "
+             "within 1 sd / within x1.5 / NT kept.  The ES columns at other vented "
+             "stiffnesses are in the `jammed_lock_fraction` table above (they move with it).",
+             "", "| bottom ring (mm) | clearance (mm) | "
+             + " | ".join(f"lock {v:g}" for v in locks) + " |",
+             "|---|---|" + "---|" * len(locks)]
+    by = {}
+    for g in grid_rows:
+        by.setdefault((g["bottom_ring"], g["clearance"]), {})[g["lock_fraction"]] = g
+    for (sb, cl), row in by.items():
+        cells = []
+        for v in locks:
+            c = row[v]["counts"]
+            cells.append(f"{c['sd']} / {c['x15']} / {c['nt']}")
+        lines.append(f"| {sb:g} | {cl:g} | " + " | ".join(cells) + " |")
+    best = sorted(grid_rows, key=lambda g: (-g["counts"]["x15"], -g["counts"]["sd"],
+                                            -g["counts"]["nt"]))[:5]
+    lines += ["", "Best combinations (most cells within x1.5; `*` within 1 sd, `!` a touch "
+              "where the paper has NT):", ""]
+    for g in best:
+        c = g["counts"]
+        lines.append(f"- bottom ring {g['bottom_ring']:g} mm, clearance {g['clearance']:g} "
+                     f"mm, lock {g['lock_fraction']:g}: {c['sd']} / {c['x15']} of "
+                     f"{c['n_num']}, NT {c['nt']}/{c['n_nt']} -- {_tendon_cells_text(g['rows'])}")
+    return lines + [""]
+
+
+def _lab_summary(study, unknowns=UNKNOWNS) -> list[str]:
+    """Markdown lines: per unknown, the range of the cell counts over its values, the best
+    value (not adopted) and how many cells it decides, most decisive first."""
+    by = {}
+    for rec in study:
+        by.setdefault(rec["key"], []).append(rec)
+    items = []
+    for unk in unknowns:
+        recs = by.get(unk.key)
+        if not recs:
+            continue
+        sd = [r["counts"]["sd"] for r in recs]
+        x15 = [r["counts"]["x15"] for r in recs]
+        nt = [r["counts"]["nt"] for r in recs]
+        best = max(recs, key=lambda r: (r["counts"]["x15"], r["counts"]["sd"],
+                                        r["counts"]["nt"]))
+        items.append((len(_decides(recs)), unk, sd, x15, nt, best))
+    items.sort(key=lambda t: -t[0])
+    n_num, n_nt = study[0]["counts"]["n_num"], study[0]["counts"]["n_nt"]
+    lines = ["## What the lab should measure, and which cells it decides", "",
+             "Ranked by the number of given cells whose verdict (within 1 sd, or NT kept) "
+             "changes over the studied range.  `best` is the value with the most cells "
+             "within x1.5 -- reported, not adopted.", "",
+             f"| unknown | cells decided | 1 sd (of {n_num}) | x1.5 (of {n_num}) | NT (of "
+             f"{n_nt}) | best value: 1 sd / x1.5 / NT |", "|---|---|---|---|---|---|"]
+    for n, unk, sd, x15, nt, best in items:
+        c = best["counts"]
+        lines.append(f"| {unk.label} | {n} | {min(sd)}-{max(sd)} | {min(x15)}-{max(x15)} | "
+                     f"{min(nt)}-{max(nt)} | {best['value']:g}: {c['sd']} / {c['x15']} / "
+                     f"{c['nt']} |")
+    return lines + [""]

@@ -45,3 +45,74 @@ def test_lambda_cost_is_zero_inside_the_papers_range_and_quadratic_outside():
     assert cal.lambda_cost({"a": 0.09, "b": 0.15, "c": 0.2}) == 0.0
     assert cal.lambda_cost({"a": 0.24}) == pytest.approx(4.0, rel=1e-9)
     assert cal.lambda_cost({"a": 0.07, "b": float("nan")}) == pytest.approx(1.0, rel=1e-9)
+
+
+# ------------------------------------------------------------ rig sensitivity study
+# docs/rig-sensitivity.md, `jsnake calibrate --sensitivity`: the rig unknowns are varied in
+# memory on copies of the given scenarios; the bundled problem files are never touched.
+
+def _scenarios():
+    return {sc.name: sc for sc in cal.load_scenarios()}
+
+
+def test_scenario_variant_moves_only_the_named_ring_and_leaves_the_file_alone():
+    import hashlib
+    sc = _scenarios()["S-Sharp"]
+    src = cal.resolve_problem("problems/s_sharp.toml")
+    before = hashlib.sha256(src.read_bytes()).hexdigest()
+    var = cal.scenario_variant(sc, {"bottom": 30.0})
+    assert hashlib.sha256(src.read_bytes()).hexdigest() == before
+    s0, s1 = cal.ring_s_mm(sc), cal.ring_s_mm(var)
+    assert s0["bottom"] == pytest.approx(15.0, abs=1e-9)
+    assert s1["bottom"] == pytest.approx(30.0, abs=1e-9)
+    assert s1["middle"] == pytest.approx(s0["middle"], abs=1e-12)
+    assert s1["top"] == pytest.approx(s0["top"], abs=1e-12)
+    # the ring's centre is on the centreline at its new arc length (30 mm is 7.5 mm into
+    # the first arc, past the 22.515 mm lead-in): it left the entry axis x = 0
+    cp = {c.name: c for c in var.problem.checkpoints}["bottom"]
+    assert abs(cp.position[0]) > 1e-4
+    with pytest.raises(cal.BadInputError, match="no checkpoint named"):
+        cal.scenario_variant(sc, {"nowhere": 10.0})
+
+
+def test_bottom_ring_moved_into_the_s_bend_is_touched_by_the_tendon_only_body():
+    # docs/calibration.md: at s = 15 mm (the distal pole of the first segment, which pivots
+    # about the entry) the S-Sharp tendon-only body never touches the bottom ring (Table II:
+    # 129-249 mN).  Inside the first arc the soft body presses it (the study's claim).
+    from planner.mechanics import load_params, simulate
+    sc = _scenarios()["S-Sharp"]
+    params = load_params()
+    got = {}
+    for s in (15.0, 30.0):
+        var = cal.scenario_variant(sc, {"bottom": s})
+        pred = simulate(var.problem, var.bends, var.directions, mode="tdcr", strategy=None,
+                        params=params, record_rects=False)
+        assert pred.status == "ok"
+        got[s] = [pred.forces["bottom"][ph] for ph in cal.PHASES]
+    assert got[15.0] == [0.0, 0.0, 0.0]
+    assert min(got[30.0]) > 0.05   # N: every phase touches, far above the 5 mN floor
+
+
+def test_sensitivity_counts_and_decided_cells():
+    sd = {"mean_mN": 100.0, "sd_mN": 10.0}
+    rows_a = [{"scenario": "X", "checkpoint": "middle", "phase": "phase2", "column": "Tendon",
+               "paper": sd, "model_mN": 95.0, "within_sd": True, "ratio": 0.95},
+              {"scenario": "X", "checkpoint": "top", "phase": "phase3", "column": "ES1",
+               "paper": "NT", "model_mN": 0.0, "within_sd": True, "ratio": None}]
+    rows_b = [dict(rows_a[0], model_mN=140.0, within_sd=False, ratio=1.4),
+              dict(rows_a[1], model_mN=30.0, within_sd=False)]
+    assert cal._count(rows_a) == {"n_num": 1, "sd": 1, "x15": 1, "n_nt": 1, "nt": 1}
+    assert cal._count(rows_b) == {"n_num": 1, "sd": 0, "x15": 1, "n_nt": 1, "nt": 0}
+    dec = cal._decides([{"rows": rows_a}, {"rows": rows_b}])
+    assert dec == ["X middle 2 Tendon (95 .. 140 mN)", "X top 3 ES1 (NT .. 30 mN)"]
+    assert cal._decides([{"rows": rows_a}, {"rows": rows_a}]) == []
+
+
+def test_calibrate_sensitivity_and_report_only_are_exclusive(capsys, tmp_path):
+    from planner.cli import main
+    out = tmp_path / "s.md"
+    rc = main(["calibrate", "--sensitivity", "--report-only", "--sensitivity-report",
+               str(out)])
+    err = capsys.readouterr().err
+    assert rc == 2 and "exclusive" in err and "Traceback" not in err
+    assert not out.exists()

@@ -20,7 +20,9 @@ stiffness and tension cap, jammed lock fraction) to the rows of the paper's Tabl
 given (C-Gentle and S-Sharp; the withheld rows are never used) with a deterministic
 compass search from the built-in defaults.  Writes the versioned parameter file (default:
 the packaged planner/data/mechanics_params.json) and docs/calibration.md with the fit
-cell by cell.  --report-only re-renders the report for the current parameters."""
+cell by cell.  --report-only re-renders the report for the current parameters;
+--sensitivity runs the rig sensitivity study (docs/rig-sensitivity.md) instead: the rig
+unknowns the paper does not give, varied one at a time in memory, nothing refitted."""
 
 
 def fit_version(params) -> str:
@@ -48,6 +50,12 @@ def register(sub) -> None:
                    help="Markdown report to write (default docs/calibration.md)")
     p.add_argument("--report-only", action="store_true",
                    help="do not fit; evaluate the current parameters and write the report")
+    p.add_argument("--sensitivity", action="store_true",
+                   help="do not fit; run the rig sensitivity study (ring positions, pathway "
+                        "clearance, vented stiffness varied one at a time in memory, the "
+                        "other parameters as calibrated) and write --sensitivity-report")
+    p.add_argument("--sensitivity-report", default="docs/rig-sensitivity.md",
+                   help="Markdown report of --sensitivity (default docs/rig-sensitivity.md)")
     p.set_defaults(func=run)
 
 
@@ -64,6 +72,17 @@ def _check_args(args) -> None:
     if args.max_evals < 1:
         raise BadInputError(f"--max-evals is {args.max_evals}, expected an integer >= 1 "
                             "(default 80).", field="--max-evals")
+    if args.report_only and args.sensitivity:
+        raise BadInputError("--report-only and --sensitivity are exclusive: --sensitivity "
+                            "writes only its own report (--sensitivity-report).",
+                            field="--sensitivity")
+    if args.sensitivity:
+        if args.output is not None:
+            check_input_file(args.output, "-o parameter file",
+                             hint="With --sensitivity, -o names the parameter JSON to "
+                                  "study; omit it for the packaged one.")
+        check_output_file(args.sensitivity_report, "--sensitivity-report", what="report")
+        return
     if args.report_only:
         if args.output is not None:
             check_input_file(args.output, "-o parameter file",
@@ -84,6 +103,15 @@ def run(args) -> int:
     _check_args(args)
     scenarios = cal.load_scenarios(args.problems_dir)
     t0 = time.perf_counter()
+    if args.sensitivity:
+        params = load_params(args.output)
+        study = cal.sensitivity_study(params, scenarios, progress=progress)
+        grid = cal.tendon_grid_study(params, scenarios, progress=progress)
+        md = cal.render_sensitivity(study, params, seconds=time.perf_counter() - t0,
+                                    grid_rows=grid)
+        _atomic_write(Path(args.sensitivity_report), md)
+        progress(f"wrote {args.sensitivity_report} ({len(study)} variants)")
+        return 0
     if args.report_only:
         params = load_params(args.output)
         cost, rows = cal.objective(params, scenarios)

@@ -518,12 +518,18 @@ UNKNOWNS = (
 def _count(rows) -> dict:
     """Cell counts of :func:`compare` rows: within 1 sd, within x1.5 (numeric cells), NT
     cells reproduced."""
-    out = {"n_num": 0, "sd": 0, "x15": 0, "n_nt": 0, "nt": 0}
+    out = {"n_num": 0, "sd": 0, "x15": 0, "n_nt": 0, "nt": 0,
+           "n_num_t": 0, "sd_t": 0, "x15_t": 0}
     for r in rows:
         if isinstance(r["paper"], dict):
+            ok15 = r["ratio"] is not None and 1 / 1.5 <= r["ratio"] <= 1.5
             out["n_num"] += 1
             out["sd"] += bool(r["within_sd"])
-            out["x15"] += r["ratio"] is not None and 1 / 1.5 <= r["ratio"] <= 1.5
+            out["x15"] += ok15
+            if r["column"] == "Tendon":
+                out["n_num_t"] += 1
+                out["sd_t"] += bool(r["within_sd"])
+                out["x15_t"] += ok15
         elif r["paper"] == "NT":
             out["n_nt"] += 1
             out["nt"] += bool(r["within_sd"])
@@ -553,10 +559,13 @@ def sensitivity_study(params, scenarios, unknowns=UNKNOWNS, progress=None) -> li
     :func:`compare` rows of both scenarios, mN), ``counts`` (:func:`_count`), ``peaks``
     {scenario: {column: mN}}, ``lambda`` {channel: lambda_FTL} (parameter unknowns only:
     the ring positions do not change the shape), ``ring_s_mm`` {scenario: {ring: mm}} and
-    ``unconverged`` (states that did not converge, summed)."""
+    ``unconverged`` (states that did not converge, summed).  The first record (key
+    ``"shipped"``) is the model as shipped."""
     from .mechanics import simulate
     out = []
-    for unk in unknowns:
+    shipped = Unknown("shipped", "shipped parameters and problem files", (1.0,), "param",
+                      param="k_body", scale=params.k_body)
+    for unk in (shipped, *unknowns):
         for value in unk.values:
             p, scs = _variant_inputs(unk, value, params, scenarios)
             rows, peaks, unconv = [], {}, 0
@@ -675,14 +684,24 @@ def render_sensitivity(study, params, unknowns=UNKNOWNS, seconds: float | None =
              f"at its calibrated value (parameters version `{params.version}`).  This is a "
              "study, not a refit: nothing here changes the shipped parameters or problem "
              "files, and no value in it is adopted without a measurement.", "",
-             "Columns: counts over the given cells (20 numeric, 40 NT); then per "
+             "Columns: counts over the given cells (20 numeric, 40 NT; `of them T`: the "
+             "tendon-only numeric cells within 1 sd / x1.5); then per "
              "checkpoint/phase with a numeric paper cell: `T` tendon-only, `ES` ES1..ES4 "
              "(one number if all four agree), in mN; `*` = within the paper's 1 sd, `NT` = "
              "no touch (segment mean < 5 mN); `NT misses` = the paper's NT cells the model "
              "touches (`!`), with the forces.  `peak` = the largest contact force of any "
              "state (the optimiser's objective), tendon-only vs the largest ES column.", ""]
-    hdr = ["value", "1 sd", "x1.5", "NT"]
-    paper_row = ["paper", "", "", ""]
+    base = next((r for r in study if r["key"] == "shipped"), None)
+    if base is not None:
+        c = base["counts"]
+        lines += [f"Shipped model: {c['sd']} / {c['n_num']} numeric cells within 1 sd, "
+                  f"{c['x15']} / {c['n_num']} within x1.5 -- of the {c['n_num_t']} "
+                  f"tendon-only cells {c['sd_t']} within 1 sd and {c['x15_t']} within x1.5, "
+                  f"of the {c['n_num'] - c['n_num_t']} FJM (ES) cells {c['sd'] - c['sd_t']} "
+                  f"and {c['x15'] - c['x15_t']} -- and {c['nt']} / {c['n_nt']} NT cells "
+                  "kept.", ""]
+    hdr = ["value", "1 sd", "x1.5", "of them T", "NT"]
+    paper_row = ["paper", "", "", "", ""]
     groups = []
     for sc in scen:
         for cp, ph in _groups(sc, first):
@@ -722,13 +741,14 @@ def render_sensitivity(study, params, unknowns=UNKNOWNS, seconds: float | None =
                 if v:
                     pk.append(f"{v['Tendon']:.0f} / {max(v[k] for k in COLUMNS[1:]):.0f}")
             row = [val, f"{c['sd']}/{c['n_num']}", f"{c['x15']}/{c['n_num']}",
-                   f"{c['nt']}/{c['n_nt']}", *cells, _nt_misses(rec["rows"]), " · ".join(pk)]
+                   f"{c['sd_t']} / {c['x15_t']} of {c['n_num_t']}", f"{c['nt']}/{c['n_nt']}",
+                   *cells, _nt_misses(rec["rows"]), " · ".join(pk)]
             row += [f"{rec['lambda'][k]:.3f}" for k in lam_cols]
             lines.append("| " + " | ".join(row) + " |")
         dec = _decides(recs)
         lines += ["", "Cells whose verdict changes over this range: "
                   + ("; ".join(dec) if dec else "none") + ".", ""]
-    lines += render_tendon_grid(list(grid_rows))
+    lines += render_tendon_grid(list(grid_rows), base)
     lines += _lab_summary(study, unknowns)
     if seconds is not None:
         lines += [f"Run time: {seconds:.0f} s ({len(study)} variants x 10 simulations"
@@ -786,7 +806,7 @@ def _tendon_cells_text(rows) -> str:
     return ", ".join(parts)
 
 
-def render_tendon_grid(grid_rows) -> list[str]:
+def render_tendon_grid(grid_rows, base=None) -> list[str]:
     """Markdown lines of :func:`tendon_grid_study`: per (bottom ring, clearance) and vented
     stiffness, the tendon-only numeric cells within 1 sd / x1.5 and the NT cells kept;
     then the best combinations with their cells."""
@@ -820,6 +840,14 @@ def render_tendon_grid(grid_rows) -> list[str]:
         lines.append(f"- bottom ring {g['bottom_ring']:g} mm, clearance {g['clearance']:g} "
                      f"mm, lock {g['lock_fraction']:g}: {c['sd']} / {c['x15']} of "
                      f"{c['n_num']}, NT {c['nt']}/{c['n_nt']} -- {_tendon_cells_text(g['rows'])}")
+    if base is not None:
+        c = base["counts"]
+        es15 = c["x15"] - c["x15_t"]
+        t15 = max(g["counts"]["x15"] for g in grid_rows)
+        lines += ["", f"Even with the tendon-only column's vented stiffness decoupled from the "
+                  f"FJM columns (which stay as shipped: {es15} / {c['n_num'] - c['n_num_t']} "
+                  f"within x1.5), the best rig in this grid gives {es15 + t15} / "
+                  f"{c['n_num']} numeric cells within x1.5."]
     return lines + [""]
 
 
@@ -837,20 +865,22 @@ def _lab_summary(study, unknowns=UNKNOWNS) -> list[str]:
         sd = [r["counts"]["sd"] for r in recs]
         x15 = [r["counts"]["x15"] for r in recs]
         nt = [r["counts"]["nt"] for r in recs]
+        x15t = [r["counts"]["x15_t"] for r in recs]
         best = max(recs, key=lambda r: (r["counts"]["x15"], r["counts"]["sd"],
                                         r["counts"]["nt"]))
-        items.append((len(_decides(recs)), unk, sd, x15, nt, best))
+        items.append((len(_decides(recs)), unk, sd, x15, x15t, nt, best))
     items.sort(key=lambda t: -t[0])
     n_num, n_nt = study[0]["counts"]["n_num"], study[0]["counts"]["n_nt"]
     lines = ["## What the lab should measure, and which cells it decides", "",
              "Ranked by the number of given cells whose verdict (within 1 sd, or NT kept) "
              "changes over the studied range.  `best` is the value with the most cells "
              "within x1.5 -- reported, not adopted.", "",
-             f"| unknown | cells decided | 1 sd (of {n_num}) | x1.5 (of {n_num}) | NT (of "
-             f"{n_nt}) | best value: 1 sd / x1.5 / NT |", "|---|---|---|---|---|---|"]
-    for n, unk, sd, x15, nt, best in items:
+             f"| unknown | cells decided | 1 sd (of {n_num}) | x1.5 (of {n_num}) | tendon-only "
+             f"x1.5 (of {study[0]['counts']['n_num_t']}) | NT (of {n_nt}) | best value: 1 sd "
+             "/ x1.5 / NT |", "|---|---|---|---|---|---|---|"]
+    for n, unk, sd, x15, x15t, nt, best in items:
         c = best["counts"]
         lines.append(f"| {unk.label} | {n} | {min(sd)}-{max(sd)} | {min(x15)}-{max(x15)} | "
-                     f"{min(nt)}-{max(nt)} | {best['value']:g}: {c['sd']} / {c['x15']} / "
-                     f"{c['nt']} |")
+                     f"{min(x15t)}-{max(x15t)} | {min(nt)}-{max(nt)} | {best['value']:g}: "
+                     f"{c['sd']} / {c['x15']} / {c['nt']} |")
     return lines + [""]

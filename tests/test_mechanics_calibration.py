@@ -101,8 +101,13 @@ def test_sensitivity_counts_and_decided_cells():
                "paper": "NT", "model_mN": 0.0, "within_sd": True, "ratio": None}]
     rows_b = [dict(rows_a[0], model_mN=140.0, within_sd=False, ratio=1.4),
               dict(rows_a[1], model_mN=30.0, within_sd=False)]
-    assert cal._count(rows_a) == {"n_num": 1, "sd": 1, "x15": 1, "n_nt": 1, "nt": 1}
-    assert cal._count(rows_b) == {"n_num": 1, "sd": 0, "x15": 1, "n_nt": 1, "nt": 0}
+    assert cal._count(rows_a) == {"n_num": 1, "sd": 1, "x15": 1, "n_nt": 1, "nt": 1,
+                                  "n_num_t": 1, "sd_t": 1, "x15_t": 1}
+    assert cal._count(rows_b) == {"n_num": 1, "sd": 0, "x15": 1, "n_nt": 1, "nt": 0,
+                                  "n_num_t": 1, "sd_t": 0, "x15_t": 1}
+    # a miss beyond a factor 1.5 counts in neither
+    rows_c = [dict(rows_a[0], model_mN=151.0, within_sd=False, ratio=1.51)]
+    assert cal._count(rows_c)["x15"] == 0 and cal._count(rows_c)["x15_t"] == 0
     dec = cal._decides([{"rows": rows_a}, {"rows": rows_b}])
     assert dec == ["X middle 2 Tendon (95 .. 140 mN)", "X top 3 ES1 (NT .. 30 mN)"]
     assert cal._decides([{"rows": rows_a}, {"rows": rows_a}]) == []

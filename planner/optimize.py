@@ -702,6 +702,68 @@ class CheckpointedSimulation:
         self.records: list = []
 
     def _sim(self, signed, cycles):
+        sim = _snapshotting_class()(self.spec, self.env, np.asarray(signed, float), cycles,
+                                    self.mode, self.params, record_rects=False)
+        if getattr(self.problem, "paper", None):
+            sim.tube_extra = self.params.paper_rig_clearance
+        return sim
+
+    def recorder(self):
+        """A ``simulator`` factory for ``planner.mechanics.simulate`` (through
+        :func:`predict`): the full simulation it builds keeps its checkpoints here, so
+        the finite differences about a point the trust-region loop simulated anyway
+        (an accepted step) need no base run of their own; :meth:`adopt` takes them."""
+        def make(spec, env, signed, cycles, mode, params, record_rects=True):
+            sim = _snapshotting_class()(spec, env, signed, cycles, mode, params,
+                                        record_rects=record_rects)
+            sim.snaps = []
+            self._recorded = sim
+            return sim
+        self._recorded = None
+        return make
+
+    def adopt(self, records) -> bool:
+        """Take the checkpoints of the run :meth:`recorder` built (its records
+        ``records``); False if no run was built (a memo hit)."""
+        sim, self._recorded = getattr(self, "_recorded", None), None
+        if sim is None:
+            return False
+        self.snaps = sim.snaps
+        self.records = list(records)
+        return True
+
+    def base(self, signed, cycles) -> list:
+        """Run the whole plan (signed bends (n,) rad, cycles), keeping the checkpoints;
+        returns the state records."""
+        sim = self._sim(signed, cycles)
+        sim.snaps = []
+        self.records = sim.run()
+        self.snaps = sim.snaps
+        return self.records
+
+    def resume(self, c: int, signed, cycles) -> list:
+        """Records of the plan whose cycles from ``c`` on are ``cycles[c:]`` (the ones
+        before must equal :meth:`base`'s), from the checkpoint of cycle ``c`` (used once)."""
+        n_before, sim = self.snaps[c]
+        self.snaps[c] = (n_before, None)
+        if sim is None:
+            raise RuntimeError(f"checkpoint {c} was used already")
+        sim.cycles = list(cycles[c:])
+        sim.path = np.asarray(signed, float)
+        sim.records = []
+        sim.skip_start = True        # the checkpoint's state is solved already
+        recs = sim.run()
+        return self.records[:n_before] + recs
+
+
+_SNAPSHOTTING = None
+
+
+def _snapshotting_class():
+    """The FtlSimulator subclass of :class:`CheckpointedSimulation` (built once, lazily:
+    importing the simulator loads the mechanics model)."""
+    global _SNAPSHOTTING
+    if _SNAPSHOTTING is None:
         from .mechanics.ftl import FtlSimulator
 
         class _Snapshotting(FtlSimulator):
@@ -738,34 +800,8 @@ class CheckpointedSimulation:
                 finally:
                     self.records, self.snaps = recs, snaps
 
-        sim = _Snapshotting(self.spec, self.env, np.asarray(signed, float), cycles,
-                            self.mode, self.params, record_rects=False)
-        if getattr(self.problem, "paper", None):
-            sim.tube_extra = self.params.paper_rig_clearance
-        return sim
-
-    def base(self, signed, cycles) -> list:
-        """Run the whole plan (signed bends (n,) rad, cycles), keeping the checkpoints;
-        returns the state records."""
-        sim = self._sim(signed, cycles)
-        sim.snaps = []
-        self.records = sim.run()
-        self.snaps = sim.snaps
-        return self.records
-
-    def resume(self, c: int, signed, cycles) -> list:
-        """Records of the plan whose cycles from ``c`` on are ``cycles[c:]`` (the ones
-        before must equal :meth:`base`'s), from the checkpoint of cycle ``c`` (used once)."""
-        n_before, sim = self.snaps[c]
-        self.snaps[c] = (n_before, None)
-        if sim is None:
-            raise RuntimeError(f"checkpoint {c} was used already")
-        sim.cycles = list(cycles[c:])
-        sim.path = np.asarray(signed, float)
-        sim.records = []
-        sim.skip_start = True        # the checkpoint's state is solved already
-        recs = sim.run()
-        return self.records[:n_before] + recs
+        _SNAPSHOTTING = _Snapshotting
+    return _SNAPSHOTTING
 
 
 class SimulatedForceModel(MechanicsForceModel):
@@ -845,13 +881,17 @@ class SimulatedForceModel(MechanicsForceModel):
         self._lin = None
         self.mu = type(self).mu
         self._resume_verified = False
+        self._kept = None
         self.stats = {"simulations": 0, "time_s": 0.0, "linearisations": 0}
         self.__dict__.pop("use_checkpoints", None)
 
-    def simulate(self, bends, partition=None, strategy=None):
+    def simulate(self, bends, partition=None, strategy=None, *, keep_checkpoints=False):
         """(stage peaks (K,) mN, time-weighted mean wall force mN, Prediction) of the
         plan with per-slot signed bends ``bends`` (n,) rad, ``partition`` and FJM order
-        ``strategy`` (default: the current context); memoised on the exact inputs."""
+        ``strategy`` (default: the current context); memoised on the exact inputs.
+        ``keep_checkpoints``: a simulation that runs keeps its per-cycle checkpoints (the
+        last such run only), so a linearisation about these bends (:meth:`values`) starts
+        its finite differences from them instead of a base run of its own."""
         part, strat = self._ctx if partition is None else (tuple(partition), strategy)
         b = np.asarray(bends, float).ravel()
         key = (b.tobytes(), part, strat)
@@ -866,8 +906,17 @@ class SimulatedForceModel(MechanicsForceModel):
         n0 = PREDICT_STATS["simulations"]
         # through predict()'s memo: the discrete choices and the plan stage simulate the
         # same plans again (choose_by_simulation's ES1 runs, the naive plan)
+        ck = None
+        if keep_checkpoints and self.use_checkpoints and part == self._ctx[0] \
+                and strat == self._ctx[1]:
+            ck = CheckpointedSimulation(self.problem, self.mode)
         pred = predict(self.problem, th, g, cycles, mode=self.mode,
-                       strategy=strat if self.mode == "fjm" else "ES1", record_rects=False)
+                       strategy=strat if self.mode == "fjm" else "ES1", record_rects=False,
+                       simulator=None if ck is None else ck.recorder())
+        self._kept = None
+        if ck is not None and pred is not None and ck.adopt(pred.steps):
+            self._kept = (key, ck)
+            self.stats["checkpoints_kept"] = self.stats.get("checkpoints_kept", 0) + 1
         if pred is None:
             raise SolveFailedError(f"the mechanics model could not simulate a plan of "
                                    f"{self.problem.name}.", status="simulation_failed")
@@ -1038,6 +1087,13 @@ class SimulatedForceModel(MechanicsForceModel):
         simulation)."""
         if not self.use_checkpoints:
             return None
+        kept, self._kept = getattr(self, "_kept", None), None
+        if kept is not None and kept[0] == (np.asarray(b, float).ravel().tobytes(),
+                                            *self._ctx):
+            # the checkpoints of the full simulation of these bends (an accepted step):
+            # that run is the prediction itself, so it matches ``simulate`` by construction
+            self.stats["checkpoint_reused"] = self.stats.get("checkpoint_reused", 0) + 1
+            return kept[1]
         t0 = time.perf_counter()
         ck = CheckpointedSimulation(self.problem, self.mode)
         fb, mb = _stage_summary(ck.base(b, self._cycles(b)), self.K)
@@ -1083,13 +1139,14 @@ class SimulatedForceModel(MechanicsForceModel):
         K, n = self.K, self.n
         return np.concatenate([np.zeros(K + K * n + 1 + n), b, [self.mu]])
 
-    def true_forces(self, bends):
+    def true_forces(self, bends, *, keep_checkpoints: bool = False):
         """Simulated (stage peaks (K,) mN, mean mN) of the plan at ``bends``; an
         unconverged simulation (``Prediction.status``) counts as infinite force, so such
         a step or candidate is never accepted (counted in ``stats["unconverged"]``;
-        measured: 8 of 56 simulations on s_sharp, all of them > 800 mN)."""
+        measured: 8 of 56 simulations on s_sharp, all of them > 800 mN).
+        ``keep_checkpoints``: see :meth:`simulate`."""
         b = np.asarray(bends, float).ravel()
-        f, m, pred = self.simulate(b)
+        f, m, pred = self.simulate(b, keep_checkpoints=keep_checkpoints)
         if pred.status != "ok":
             self.stats["unconverged"] = self.stats.get("unconverged", 0) + 1
             return np.full_like(f, np.inf), float("inf")
@@ -1644,7 +1701,10 @@ class ChainNLP:
             p = np.concatenate([P_t.reshape(-1, order="F"), np.ravel(fpar)])
             pred = float(self._eval(x=x_try, p=p)["J"])
             b_new = self.project(self.bends_of(x_try), partition)
-            new_merit = self._true_merit(x_try, P_t, None, partition)
+            # a re-linearisation may follow at an accepted step: its simulation keeps its
+            # checkpoints for the finite differences (no separate base run)
+            new_merit = self._true_merit(x_try, P_t, None, partition,
+                                         keep=_outer + 1 < max_outer)
             step = float(np.max(np.abs(b_new - b0))) if b_new.size else 0.0
             if fparams is None or _outer > 0:   # a real linearisation (not screening)
                 trials.append((pred, new_merit, step))
@@ -1701,13 +1761,16 @@ class ChainNLP:
     mu0 = 3e3
     tol_merit = 0.05
 
-    def _true_merit(self, x, P_reg, fpar, partition=None) -> float:
+    def _true_merit(self, x, P_reg, fpar, partition=None, keep: bool = False) -> float:
         """Objective with the true (not linearised) force of a sequential model (at the
-        bends snapped to ``partition`` when given)."""
+        bends snapped to ``partition`` when given); ``keep``: a simulation model keeps
+        the run's checkpoints (:meth:`SimulatedForceModel.simulate`)."""
         b = self.bends_of(x)
         if partition is not None:
             b = self.project(b, partition)
-        f, mean = self.force_model.true_forces(b)
+        fm = self.force_model
+        f, mean = (fm.true_forces(b, keep_checkpoints=True)
+                   if keep and isinstance(fm, SimulatedForceModel) else fm.true_forces(b))
         p = np.concatenate([P_reg.reshape(-1, order="F"),
                             np.zeros(self._fparam_n) if fpar is None else np.ravel(fpar)])
         rest = float(self._eval(x=x, p=p)["rest"])
@@ -2357,7 +2420,7 @@ def _memo_put(key, problem, pred) -> None:
 
 
 def predict(problem, bends, directions, cycles, *, mode: str = "fjm", strategy: str = "ES1",
-            record_rects: bool = True):
+            record_rects: bool = True, simulator=None):
     """The mechanics model's prediction of a plan (``planner.mechanics.simulate``), or
     None when the mechanics model cannot simulate this problem (e.g. 3D).
 
@@ -2367,6 +2430,8 @@ def predict(problem, bends, directions, cycles, *, mode: str = "fjm", strategy: 
     directions, cycles, mode, strategy): a repeated call returns the same Prediction,
     and a call with ``record_rects=False`` is answered by a cached ``record_rects=True``
     run.  The simulation is deterministic, so the memo changes no number.
+    ``simulator``: passed to ``planner.mechanics.simulate`` when a simulation runs (a
+    factory of the simulator, e.g. :meth:`CheckpointedSimulation.recorder`).
     """
     PREDICT_STATS["calls"] += 1
     key = _predict_key(problem, bends, directions, cycles, mode, strategy)
@@ -2386,8 +2451,9 @@ def predict(problem, bends, directions, cycles, *, mode: str = "fjm", strategy: 
         return None
     t0 = time.perf_counter()
     try:
+        kw = {} if simulator is None else {"simulator": simulator}
         pred = sim(problem, bends, directions, cycles, mode=mode, strategy=strategy,
-                   record_rects=record_rects)
+                   record_rects=record_rects, **kw)
     except BadInputError:
         pred = None
     PREDICT_STATS["simulations"] += 1

@@ -72,3 +72,26 @@ def test_forked_finite_differences_equal_the_sequential_ones():
     for a, c in zip(out[1], out[2], strict=True):
         np.testing.assert_array_equal(a, c)
     assert np.max(np.abs(out[1][0] - out[1][1])) > 0     # the two points differ
+
+
+def test_kept_checkpoints_give_the_linearisation_of_a_base_run():
+    """s_sharp reference bends, one segment per cycle: a linearisation about bends whose
+    full simulation kept its checkpoints (``true_forces(keep_checkpoints=True)``, as the
+    trust-region loop simulates an accepted step) runs no base run of its own
+    (``checkpoint_bases`` stays 0, ``checkpoint_reused`` 1) and is identical (bitwise) to
+    one that ran its own base run."""
+    prob = load_problem(ROOT / "problems" / "s_sharp.toml")
+    b = np.asarray(prob.reference_bends(), float)
+    part = (1,) * len(b)
+    out = {}
+    for keep in (False, True):
+        O._PREDICT_CACHE.clear()
+        fm = O.SimulatedForceModel(prob, "fjm", len(b))
+        fm.set_context(part, "ES1")
+        fm.true_forces(b, keep_checkpoints=keep)
+        out[keep] = fm.values(b, part, "ES1")
+        assert fm.stats.get("checkpoint_bases", 0) == (0 if keep else 1)
+        assert fm.stats.get("checkpoint_reused", 0) == (1 if keep else 0)
+        assert fm.use_checkpoints
+    np.testing.assert_array_equal(out[False], out[True])
+    assert np.any(out[True][12:12 + 12 * len(b)] != 0)     # a non-zero Jacobian

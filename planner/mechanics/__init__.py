@@ -150,8 +150,12 @@ def reference_env(spec, signed_bends, radius: float = 0.010, ring_s=None, gravit
 def simulate(problem, bends, directions=None, cycles=None, mode: str = "fjm",
              strategy: str | None = "ES1", params: MechanicsParams | None = None, *,
              env: Env | None = None, spec=None, record_rects: bool = True,
-             lambda_window: int = 4) -> Prediction:
+             lambda_window: int = 4, simulator=None) -> Prediction:
     """Simulate an FTL execution and aggregate its forces (see module docstring).
+
+    ``simulator``: optional factory with FtlSimulator's signature (default
+    ``FtlSimulator``), e.g. a subclass that keeps per-cycle checkpoints
+    (``planner.optimize.CheckpointedSimulation``); it must not change the physics.
 
     ``lambda_window``: lambda_FTL is measured over the last ``lambda_window`` segments
     of extension (the paper quotes it "after 4 segments extension", Sec. V-A).
@@ -183,7 +187,8 @@ def simulate(problem, bends, directions=None, cycles=None, mode: str = "fjm",
     if strategy is None and mode == "fjm":
         first = cycles[0].fjm_order[0]
         strategy = f"ES{first}"
-    sim = FtlSimulator(spec, env, sb, cycles, mode, params, record_rects=record_rects)
+    sim = (simulator or FtlSimulator)(spec, env, sb, cycles, mode, params,
+                                      record_rects=record_rects)
     if getattr(problem, "paper", None):
         sim.tube_extra = params.paper_rig_clearance
     recs = sim.run()

@@ -488,30 +488,43 @@ class Unknown:
     scale: float = 1.0
     absolute: bool = False
     source: str = ""
+    numerics: bool = False     # a check of the model's discretisation, not a rig unknown
+    measure: str = ""          # what the lab would measure to fix it
 
 
 #: The rig unknowns the study varies (docs/rig-sensitivity.md).
 UNKNOWNS = (
     Unknown("bottom_ring", "bottom ring: distance from the entry s_mm (mm)",
             (7.5, 15.0, 22.5, 30.0, 37.5, 45.0), "ring", ring="bottom", absolute=True,
+            measure="path length from the actuator's exit (the body's first free joint) to "
+                    "the bottom ring's centre",
             source="Sec. V-B: 'at the beginning ... of the pathway'; problem files: 15 mm"),
     Unknown("middle_ring", "middle ring: offset from the problem file's s_mm (mm)",
             (-15.0, -7.5, 0.0, 7.5, 15.0), "ring", ring="middle",
+            measure="path length from the actuator's exit to the middle ring's centre",
             source="Sec. V-B: 'middle'; problem files: half the route"),
     Unknown("top_ring", "top ring: offset from the problem file's s_mm (mm)",
             (-15.0, -7.5, 0.0, 7.5, 15.0), "ring", ring="top",
+            measure="path length from the actuator's exit to the top ring's centre",
             source="Sec. V-B: 'end of the pathway'; problem files: one segment before the "
                    "end"),
     Unknown("clearance", "pathway clearance beyond the rings, `paper_rig_clearance` (mm)",
             (0.5, 1.0, 2.0, 3.0, 4.2, 6.0, 8.0, 12.0), "param", param="paper_rig_clearance",
-            scale=1e-3, source="not in the paper; fitted 4.2 mm"),
+            scale=1e-3, measure="inner width of the pathway between the rings (a drawing of "
+                                "the rig)", source="not in the paper; fitted 4.2 mm"),
     Unknown("lock_fraction", "vented stiffness: `jammed_lock_fraction` (-)",
             (0.0, 0.15, 0.3, 0.5, 0.7, 0.85, 0.95), "param", param="jammed_lock_fraction",
+            measure="bending stiffness per joint of the robot with its four FJMs vented "
+                    "(cantilever load vs tip deflection)",
             source="Sec. IV-A 3400 % is the FJM's own ratio; fitted 0.3"),
     Unknown("k_body", "vented stiffness: `k_body` (mN m/rad)",
             (0.1, 0.2, 0.5, 1.0, 2.0, 5.0, 10.0, 20.0), "param", param="k_body",
-            scale=1e-3, source="not in the paper; fitted 0.2 mN m/rad (the search's lower "
+            scale=1e-3, measure="the same cantilever test without FJMs (body alone)",
+            source="not in the paper; fitted 0.2 mN m/rad (the search's lower "
                                "bound)"),
+    Unknown("substeps", "numerics check: advance sub-steps per segment (-)", (3, 6),
+            "param", param="substeps_per_segment",
+            source="fixed 3 (docs/mechanics.md, Parameters); not a rig unknown", numerics=True),
 )
 
 
@@ -539,7 +552,10 @@ def _count(rows) -> dict:
 def _variant_inputs(unk: Unknown, value, params, scenarios):
     """(params, scenarios) of one value of an unknown (in memory)."""
     if unk.kind == "param":
-        return params.with_values(**{unk.param: float(value) * unk.scale}), scenarios
+        v = float(value) * unk.scale
+        if isinstance(getattr(params, unk.param), int):
+            v = int(round(v))
+        return params.with_values(**{unk.param: v}), scenarios
     out = []
     for sc in scenarios:
         base = ring_s_mm(sc)[unk.ring]
@@ -860,7 +876,7 @@ def _lab_summary(study, unknowns=UNKNOWNS) -> list[str]:
     items = []
     for unk in unknowns:
         recs = by.get(unk.key)
-        if not recs:
+        if not recs or unk.numerics:
             continue
         sd = [r["counts"]["sd"] for r in recs]
         x15 = [r["counts"]["x15"] for r in recs]
@@ -877,10 +893,10 @@ def _lab_summary(study, unknowns=UNKNOWNS) -> list[str]:
              "within x1.5 -- reported, not adopted.", "",
              f"| unknown | cells decided | 1 sd (of {n_num}) | x1.5 (of {n_num}) | tendon-only "
              f"x1.5 (of {study[0]['counts']['n_num_t']}) | NT (of {n_nt}) | best value: 1 sd "
-             "/ x1.5 / NT |", "|---|---|---|---|---|---|---|"]
+             "/ x1.5 / NT | measurement |", "|---|---|---|---|---|---|---|---|"]
     for n, unk, sd, x15, x15t, nt, best in items:
         c = best["counts"]
         lines.append(f"| {unk.label} | {n} | {min(sd)}-{max(sd)} | {min(x15)}-{max(x15)} | "
                      f"{min(x15t)}-{max(x15t)} | {min(nt)}-{max(nt)} | {best['value']:g}: "
-                     f"{c['sd']} / {c['x15']} / {c['nt']} |")
+                     f"{c['sd']} / {c['x15']} / {c['nt']} | {unk.measure} |")
     return lines + [""]

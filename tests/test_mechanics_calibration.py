@@ -121,3 +121,19 @@ def test_calibrate_sensitivity_and_report_only_are_exclusive(capsys, tmp_path):
     err = capsys.readouterr().err
     assert rc == 2 and "exclusive" in err and "Traceback" not in err
     assert not out.exists()
+
+
+def test_sensitivity_study_zero_offset_reproduces_the_shipped_cells():
+    # a ring moved by 0 mm is the problem rebuilt in memory (problem_from_dict): the same
+    # cells as the shipped problem file, and the rendered report has its table
+    from planner.mechanics import load_params
+    params = load_params()
+    unk = cal.Unknown("middle_ring", "middle ring offset (mm)", (0.0,), "ring", ring="middle")
+    study = cal.sensitivity_study(params, cal.load_scenarios(), unknowns=(unk,))
+    assert [r["key"] for r in study] == ["shipped", "middle_ring"]
+    shipped, moved = study
+    assert moved["counts"] == shipped["counts"] and shipped["counts"]["n_num"] == 20
+    assert [r["model_mN"] for r in moved["rows"]] == [r["model_mN"] for r in shipped["rows"]]
+    md = cal.render_sensitivity(study, params, unknowns=(unk,))
+    assert "## middle ring offset (mm)" in md and "Shipped model:" in md
+    assert "Cells whose verdict changes over this range: none." in md

@@ -234,7 +234,7 @@ def _from_x(params, names, x):
     return params.with_values(**kw)
 
 
-def fit(start, scenarios, names=None, max_evals: int = 80, step0: float = 0.7,
+def fit(start, scenarios, names=None, max_evals: int = 200, step0: float = 0.7,
         step_min: float = 0.08, progress=None):
     """Deterministic pattern (compass) search in log-parameter space.
 
@@ -400,7 +400,15 @@ def render_markdown(rows, params, cost, extra_lines=()) -> str:
               "reach, cost ~350 each and drowned the rest); plus the peak-force trend "
               "(`trend_cost`, Fig. 4) and lambda_FTL outside 0.09-0.2 (`lambda_cost`, "
               "Sec. V-A).  NT = a segment mean below 5 mN (assumed sensor floor).",
-              "- Model changes since the previous fit (docs/mechanics.md, M3): steering "
+              "- Model changes since the previous fit (docs/mechanics.md, M3.1, "
+              "Numerics): a ring in the gap between two rolling caps is felt by the nearer "
+              "segment end (it was felt by none, and the sample assignment flipped), a "
+              "state whose assignment does not settle is solved once more before it is "
+              "recorded (it was recorded at a never-solved assignment: the M3 fit's "
+              "S-Sharp FJM cells came from such states), 6 advance sub-steps per segment "
+              "instead of 3 (the peaks were sampled 22-24 % low), and 200 evaluations "
+              "of the search instead of 80 (still improving at 80).",
+              "- Before (M3): steering "
               "servo in FJM mode with a tension cap (the eq. (1) pull of M2 steered the "
               "15 deg heads to 10.3 deg), FJM friction as an internal force pair (M2's "
               "unbalanced rail friction bowed the advancing body outwards), the jam after "
@@ -511,20 +519,21 @@ UNKNOWNS = (
     Unknown("clearance", "pathway clearance beyond the rings, `paper_rig_clearance` (mm)",
             (0.5, 1.0, 2.0, 3.0, 4.2, 6.0, 8.0, 12.0), "param", param="paper_rig_clearance",
             scale=1e-3, measure="inner width of the pathway between the rings (a drawing of "
-                                "the rig)", source="not in the paper; fitted 4.2 mm"),
+                                "the rig)",
+            source="not in the paper; fitted (docs/calibration.md)"),
     Unknown("lock_fraction", "vented stiffness: `jammed_lock_fraction` (-)",
             (0.0, 0.15, 0.3, 0.5, 0.7, 0.85, 0.95), "param", param="jammed_lock_fraction",
             measure="bending stiffness per joint of the robot with its four FJMs vented "
                     "(cantilever load vs tip deflection)",
-            source="Sec. IV-A 3400 % is the FJM's own ratio; fitted 0.3"),
+            source="Sec. IV-A 3400 % is the FJM's own ratio; fitted (docs/calibration.md)"),
     Unknown("k_body", "vented stiffness: `k_body` (mN m/rad)",
             (0.1, 0.2, 0.5, 1.0, 2.0, 5.0, 10.0, 20.0), "param", param="k_body",
             scale=1e-3, measure="the same cantilever test without FJMs (body alone)",
-            source="not in the paper; fitted 0.2 mN m/rad (the search's lower "
-                               "bound)"),
-    Unknown("substeps", "numerics check: advance sub-steps per segment (-)", (3, 6),
+            source="not in the paper; fitted (docs/calibration.md)"),
+    Unknown("substeps", "numerics check: advance sub-steps per segment (-)", (3, 6, 12, 24),
             "param", param="substeps_per_segment",
-            source="fixed 3 (docs/mechanics.md, Parameters); not a rig unknown", numerics=True),
+            source="fixed 6 (docs/mechanics.md, Numerics; 3 before M3.1); not a rig unknown",
+            numerics=True),
 )
 
 

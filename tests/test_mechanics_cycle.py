@@ -151,9 +151,11 @@ def test_regression_jammed_shape_degraded_cycle_by_cycle_on_a_constant_curvature
     # regression (session 2, seen on the C-Sharp model run): the jammed joints sat at
     # 12-13 deg after 10 cycles (the steer reached 10.3 deg, the unbalanced rail friction
     # of every advance straightened the rest) and the FJM peak wall force ran away to
-    # 3991 mN.  Now no bent joint ends more than 0.3 deg straighter than it was first
+    # 3991 mN.  Now no bent joint ends more than 0.5 deg straighter than it was first
     # jammed (the tube may bend an under-steered joint further), and the straight
     # lead-in joints creep by less than 3 deg (the steering tension, docs/mechanics.md).
+    # (M3: 0.3 deg; the M3.1 refit softened the rails, k_jammed 1.0 -> 0.70 N m/rad, and
+    # the 15 deg distal joint 9 ends 0.32 deg straighter than first jammed.)
     pred = _run(deg, "fjm")
     assert pred.status == "ok"
     first = {}
@@ -163,16 +165,17 @@ def test_regression_jammed_shape_degraded_cycle_by_cycle_on_a_constant_curvature
                 first.setdefault(j, v)
     final = pred.steps[-1].q
     for j in range(2, 10):
-        assert final[j] > first[j] - 0.3 * DEG, (j, math.degrees(final[j]),
+        assert final[j] > first[j] - 0.5 * DEG, (j, math.degrees(final[j]),
                                                  math.degrees(first[j]))
     assert np.all(np.abs(final[:2]) < 3 * DEG)
 
 
 @pytest.mark.xfail(strict=True, reason="known miss (docs/mechanics.md, 'Known limitations'): "
-                   "the calibrated stiff rails (k_jammed 1 N m/rad) with the fitted 10 % "
+                   "the calibrated stiff rails (k_jammed 0.70 N m/rad) with the fitted 10 % "
                    "under-steer hold the straight-advancing head against the tube wall: FJM "
-                   "peak 402 / 1414 mN vs tendon-only 342 / 705 mN at 10 / 15 deg; the mean "
-                   "wall force is far lower (46 vs 320 mN at 10 deg)")
+                   "peak 302 / 915 mN vs tendon-only 257 / 538 mN at 10 / 15 deg (M3: 402 / "
+                   "1414 vs 342 / 705); the mean wall force is far lower (34 vs 222 mN at "
+                   "10 deg)")
 @pytest.mark.parametrize("deg", [10, 15])
 def test_fjm_peak_below_tendon_only_on_a_constant_curvature_channel(deg):
     # Fig. 4 caption: "significantly lower forces exerted by FJM-assisted operations

@@ -93,7 +93,8 @@ def test_fast_numerics_equal_reference_on_the_paper_channels(monkeypatch, name, 
     b, d = np.abs(sb), np.where(sb >= 0, 0.0, math.pi)
     ref, fast = _both(monkeypatch, prob, b, d, mode=mode, params=load_params(),
                       record_rects=True)
-    assert len(fast.steps) == (157 if mode == "fjm" else 49)   # all steps of 12 cycles
+    # all steps of 12 cycles (6 advance sub-steps per segment since M3.1; 3 gave 157 / 49)
+    assert len(fast.steps) == (193 if mode == "fjm" else 85)
     _assert_same(ref, fast)
 
 

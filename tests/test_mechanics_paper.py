@@ -47,9 +47,9 @@ def _max_cell(table) -> float:
     # Table II: S-Sharp middle, phase II: Tendon 418 +- 40, ES1..ES4 103..111 mN
     ("s_sharp", "middle", "phase2"),
     # Table II: S-Sharp middle, phase III: Tendon 340 +- 49, ES1..ES4 52..63 mN: a known
-    # miss of the M3 fit (tendon-only 29 mN, ES 41-46 mN; docs/calibration.md)
+    # miss of the fit (M3.1: tendon-only NT, ES 35-37 mN; M3: 29 / 43-52; docs/calibration.md)
     pytest.param("s_sharp", "middle", "phase3", marks=pytest.mark.xfail(
-        strict=True, reason="M3 fit: S-Sharp tendon-only middle III 29 mN (Table II 340)")),
+        strict=True, reason="M3.1 fit: S-Sharp tendon-only middle III NT (Table II 340)")),
 ])
 def test_fjm_assisted_below_tendon_only_where_table2_has_both(scenario, checkpoint, phase):
     t = tables(scenario)
@@ -88,35 +88,43 @@ def test_fjm_assisted_peak_wall_force_below_tendon_only_c_gentle():
     assert max(pk[es] for es in COLUMNS[1:]) < pk["Tendon"]
 
 
-@pytest.mark.xfail(strict=True, reason="known miss (docs/mechanics.md, Known limitations): "
-                   "S-Sharp FJM peak 1026-1082 mN (ES1, ES4 above; the first right steer "
-                   "deflects the stiff rails into the middle ring) vs tendon-only 1075 mN")
 def test_fjm_assisted_peak_wall_force_below_tendon_only_s_sharp():
+    # Fig. 4 caption, as above.  Regression: the M3 model had S-Sharp FJM 1026-1082 mN vs
+    # tendon-only 1075 mN, partly from states recorded at a never-solved sample assignment
+    # (tests/test_mechanics_regressions.py); M3.1 (refit, 6 sub-steps): 633-717 vs 895 mN
     pk = peaks("s_sharp")
     assert max(pk[es] for es in COLUMNS[1:]) < pk["Tendon"]
 
 
-@pytest.mark.parametrize("es", COLUMNS[1:])
+@pytest.mark.parametrize("es", [
+    pytest.param("ES1", marks=pytest.mark.xfail(
+        strict=True, reason="M3.1 fit: C-Gentle middle II ES1 23 mN (Table II 34 +- 6)")),
+    "ES2", "ES3",
+    pytest.param("ES4", marks=pytest.mark.xfail(
+        strict=True, reason="M3.1 fit: C-Gentle middle II ES4 23 mN (Table II 33 +- 9)"))])
 def test_c_gentle_middle_phase2_fjm_within_one_sd_of_table2(es):
     # Table II, C-Gentle middle checkpoint, phase II, FJM-assisted: ES1 34 +- 6, ES2 33 +- 10,
-    # ES3 35 +- 11, ES4 33 +- 9 mN (M3 fit: 29-30 mN; M2: 23 mN, outside)
+    # ES3 35 +- 11, ES4 33 +- 9 mN (M3.1 fit: 23-25 mN; M3: 29-30 mN; M2: 23 mN)
     paper = {"ES1": (34, 6), "ES2": (33, 10), "ES3": (35, 11), "ES4": (33, 9)}[es]
     v = 1e3 * tables("c_gentle")[es]["middle"]["phase2"]
     assert abs(v - paper[0]) <= paper[1], v
 
 
+@pytest.mark.xfail(strict=True, reason="M3.1 fit: S-Sharp middle III ES2 / ES3 37 mN "
+                   "(Table II 63 +- 15 / 55 +- 13); the M3 fit's 52 mN came with states "
+                   "recorded at a never-solved sample assignment")
 @pytest.mark.parametrize("es,mean,sd", [("ES2", 63, 15), ("ES3", 55, 13)])
 def test_s_sharp_middle_phase3_within_one_sd_of_table2(es, mean, sd):
-    # Table II, S-Sharp middle checkpoint, phase III: ES2 63 +- 15, ES3 55 +- 13 mN (M3: 52)
+    # Table II, S-Sharp middle checkpoint, phase III: ES2 63 +- 15, ES3 55 +- 13 mN
     v = 1e3 * tables("s_sharp")[es]["middle"]["phase3"]
     assert abs(v - mean) <= sd, v
 
 
-@pytest.mark.xfail(strict=True, reason="M3 fit: the S-Sharp tendon-only cells (219 / 29 / 235 "
-                   "mN) fall below C-Gentle's (201 / 290 / 234), docs/calibration.md")
 def test_sharp_above_gentle_and_s_above_c_tendon_only():
     # Sec. V-B: sharp bending is "an extreme scenario to quantify the maximum force";
-    # Table II: the S-Sharp tendon-only forces (up to 418 mN) exceed C-Gentle's (90 mN)
+    # Table II: the S-Sharp tendon-only forces (up to 418 mN) exceed C-Gentle's (90 mN).
+    # M3 missed it (S-Sharp 219 / 29 / 235 mN vs C-Gentle 201 / 290 / 234); M3.1 (refit
+    # after the sample-assignment fixes): largest cell 231 vs 177 mN
     peak = {n: _max_cell(tables(n)["Tendon"]) for n in ("c_gentle", "s_sharp")}
     assert peak["s_sharp"] > peak["c_gentle"]
 

@@ -41,8 +41,8 @@ def register(sub) -> None:
                        description=DESCRIPTION)
     p.add_argument("--problems-dir", default=None,
                    help="directory holding c_gentle.toml and s_sharp.toml (default: problems/)")
-    p.add_argument("--max-evals", type=int, default=80,
-                   help="objective evaluations of the search (default 80; each runs the "
+    p.add_argument("--max-evals", type=int, default=200,
+                   help="objective evaluations of the search (default 200; each runs the "
                         "two scenarios in all five columns)")
     p.add_argument("-o", "--output", default=None,
                    help="parameter file to write (default: the packaged one)")
@@ -71,7 +71,7 @@ def _check_args(args) -> None:
     from ..fileio import check_input_file, check_output_file
     if args.max_evals < 1:
         raise BadInputError(f"--max-evals is {args.max_evals}, expected an integer >= 1 "
-                            "(default 80).", field="--max-evals")
+                            "(default 200).", field="--max-evals")
     if args.report_only and args.sensitivity:
         raise BadInputError("--report-only and --sensitivity are exclusive: --sensitivity "
                             "writes only its own report (--sensitivity-report).",

@@ -221,7 +221,8 @@ def simulate(problem, bends, directions=None, cycles=None, mode: str = "fjm",
     status = "ok" if sim.unconverged == 0 else "unconverged"
     diag = {"states": len(recs), "max_residual": sim.max_residual,
             "unconverged_states": sim.unconverged,
-            "servo_unconverged": sim.servo_unconverged, "params_version": params.version,
+            "servo_unconverged": sim.servo_unconverged,
+            "assignment_unsettled": sim.unsettled, "params_version": params.version,
             "segments_deployed": n_dep,
             "jam_history": [[(c, d, [float(x) for x in r]) for c, d, r in f.history]
                             for f in sim.fjms]}

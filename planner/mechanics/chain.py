@@ -647,6 +647,7 @@ int jsnake_assign_state(int mj, int N, int S, const double *T, const double *tl,
                         const double *nrm, const double *rad, const unsigned char *valid,
                         int nr, const double *rs, const double *rh, const double *rcen,
                         const double *rnrm, const double *rrad, double tube_extra,
+                        double gap_reach,
                         double *P, const long long *off, long long *idx, double *so,
                         double *X, long long *ring_of) {
   int nS = N * S, n = mj * S;
@@ -692,6 +693,28 @@ int jsnake_assign_state(int mj, int N, int S, const double *T, const double *tl,
         rR[i] = rrad[q]; rw[i] = 1.0; ring_of[i] = q;
         break;
       }
+    }
+  }
+  /* a ring in the gap between two rolling caps (no segment spans it): the nearer free
+     segment end takes it (RING_GAP_REACH, see FtlSimulator._assign_py) */
+  for (int q = 0; q < nr; ++q) {
+    int taken = 0;
+    for (int i = 0; i < mj; ++i) taken |= ring_of[i] == q;
+    if (taken) continue;
+    int bi = -1;
+    double bo = 0.0, ba = 0.0;
+    for (int i = 0; i < mj; ++i) {
+      if (ring_of[i] >= 0) continue;
+      double c = cos(phi[i]), sn = sin(phi[i]);
+      double al = ((rcen[2 * q] - pm[2 * i]) * c + (rcen[2 * q + 1] - pm[2 * i + 1]) * sn) / L;
+      double o = al > 1.0 ? al - 1.0 : -al;
+      if (o <= gap_reach / L && (bi < 0 || o < bo)) { bi = i; bo = o; ba = al; }
+    }
+    if (bi >= 0) {
+      rt[bi] = ba < 0.0 ? 0.0 : 1.0;
+      rc[2 * bi] = rcen[2 * q]; rc[2 * bi + 1] = rcen[2 * q + 1];
+      rn[2 * bi] = rnrm[2 * q]; rn[2 * bi + 1] = rnrm[2 * q + 1];
+      rR[bi] = rrad[q]; rw[bi] = 1.0; ring_of[bi] = q;
     }
   }
   return 0;
@@ -794,7 +817,7 @@ def assign_kernel():
             st = ctypes.CDLL(str(so)).jsnake_assign_state
             i, vp, d = ctypes.c_int, ctypes.c_void_p, ctypes.c_double
             st.argtypes = ([i, i, i, vp, vp, d, d, vp, vp, i, i] + [vp] * 6 + [i] + [vp] * 5
-                           + [d] + [vp] * 6)
+                           + [d, d] + [vp] * 6)
             st.restype = i
         except (OSError, AttributeError):
             st = None
@@ -889,7 +912,7 @@ CASADI_SYMBOL_EXPORT int jsnake_solve_report(const double *z0, const double *p, 
 
 /* The report at (z, P) into buf, then jsnake_assign_state on its geometry.  ctx: the
    pointers (T, tl, s, pts, tan, nrm, rad, valid, rs, rh, rcen, rnrm, rrad, off) and the
-   integers (N, S, k, M, nr) as 64-bit words; dctx = (L, tube_extra). */
+   integers (N, S, k, M, nr) as 64-bit words; dctx = (L, tube_extra, gap_reach). */
 CASADI_SYMBOL_EXPORT int jsnake_report_assign(const double *z, double *P, double *buf,
                                               double *wk, const long long *ctx,
                                               const double *dctx, int mj, double frac,
@@ -900,7 +923,8 @@ CASADI_SYMBOL_EXPORT int jsnake_report_assign(const double *z, double *P, double
   return jsnake_assign_state(mj, (int)ctx[14], (int)ctx[15], c[0], c[1], frac, dctx[0],
                              buf + JS_PM, buf + JS_PHI, (int)ctx[16], (int)ctx[17], c[2],
                              c[3], c[4], c[5], c[6], (const unsigned char *)c[7],
-                             (int)ctx[18], c[8], c[9], c[10], c[11], c[12], dctx[1], P,
+                             (int)ctx[18], c[8], c[9], c[10], c[11], c[12], dctx[1], dctx[2],
+                             P,
                              (const long long *)c[13], idx, so, X, ring_of);
 }
 """

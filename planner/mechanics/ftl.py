@@ -26,6 +26,9 @@ from .chain import SAMPLE_T, ChainModel, smooth_pos
 _GENTLE = math.radians(10.0)
 _SERVO_TOL = 1e-11   # rad, head angle tolerance of the steering servo
 _SERVO_CAP_TOL = 1e-7  # relative tension tolerance when the servo stops at the cap (0.3 uN at 3 N)
+# m: a ring centre this far beyond a free segment end is felt by it (joint gap 0.79 mm at 15 deg)
+RING_GAP_REACH = 1e-3
+_ASSIGN_ROUNDS = 4     # solve / re-assign rounds per state (then one more solve if still moving)
 _MODEL_CACHE: dict = {}
 
 
@@ -163,6 +166,7 @@ class FtlSimulator:
         self.max_residual = 0.0
         self.unconverged = 0
         self.servo_unconverged = 0          # steering servo runs that hit max_iter
+        self.unsettled = 0                  # states whose sample assignment never settled
         self.fjms = [FjmState(i + 1, az, rest=np.zeros(self.n_path + 1))
                      for i, az in enumerate(spec.fjm_azimuths)]
         self.riding = set()      # FJM indices carried with the body (released)
@@ -409,7 +413,7 @@ class FtlSimulator:
                 ctx = np.array([T.ctypes.data, ra[5].ctypes.data, *eptrs,
                                 *(a.ctypes.data for a in ra[:5]), off.ctypes.data, *ints],
                                np.int64)
-                dctx = np.array([self.L, self.tube_extra])
+                dctx = np.array([self.L, self.tube_extra, RING_GAP_REACH])
                 keep = (ra, T, off, bufs, _KERN_BY_ENV[env])
                 kc = (fn, keep, k, len(env.s), eptrs, T.ctypes.data, ra[5].ctypes.data,
                       tuple(a.ctypes.data for a in ra[:5]), off.ctypes.data,
@@ -454,6 +458,7 @@ class FtlSimulator:
         nr = len(self.rings)
         rc = fn(mj, self.N, len(SAMPLE_T), Tp, tlp, self.ell - mj, self.L,
                 pm.ctypes.data, phi.ctypes.data, k, M, *eptrs, nr, *rptr, self.tube_extra,
+                RING_GAP_REACH,
                 P.ctypes.data, offp, *bptr)
         if rc != 0:
             return None
@@ -524,6 +529,25 @@ class FtlSimulator:
                 rR[seg] = rrad[k]
                 rw[seg] = 1.0
                 rk[seg] = k
+        if nr and mj:
+            # a ring in the gap between two rolling caps (no segment spans it; the joint
+            # gap 2 r (1 - cos(q/2)) is 0.35 mm at 10 deg, 0.79 mm at 15 deg): the nearer
+            # free segment end takes it, else no segment would feel it and the body passes
+            # through (before: the assignment flipped between "segment 6 takes the middle
+            # ring" and "no segment does" on S-Sharp until the re-assignments ran out)
+            for q in range(nr):
+                if (rk[:mj] == q).any():
+                    continue
+                out = np.where(along[q] > 1.0, along[q] - 1.0, -along[q])
+                cand = (rk[:mj] < 0) & (out <= RING_GAP_REACH / self.L)
+                if cand.any():
+                    i = int(np.argmin(np.where(cand, out, np.inf)))
+                    rt[i] = 0.0 if along[q, i] < 0.0 else 1.0
+                    rc[i] = rcen[q]
+                    rn[i] = rnrm[q]
+                    rR[i] = rrad[q]
+                    rw[i] = 1.0
+                    rk[i] = q
         P[sl["ring_t"]] = rt
         P[sl["ring_c"]] = rc.ravel()
         P[sl["ring_n"]] = rn.ravel()
@@ -559,7 +583,7 @@ class FtlSimulator:
         idx_prev, _s = self._assign(P, z, mj)
         if self.wall_friction:
             P[self.sl["samp_F"]] = self._wall_friction_loads(P, mj)
-        for it in range(3):
+        for it in range(_ASSIGN_ROUNDS):
             z, res, ev, moved = self._solve(z, P, mj)
             if self.wall_friction and it == 0:
                 # one fixed-point update of the lagged friction with the new contacts
@@ -581,6 +605,14 @@ class FtlSimulator:
                 break
             P = P2
             idx_prev = idx
+        else:
+            # the assignment did not settle in three re-assignments: solve once more with
+            # the last one, so the state is an equilibrium of the parameters it is recorded
+            # with (before, it was recorded at the previous solve's angles under a newer,
+            # never-solved assignment: a 16 N spike on C-Gentle tendon-only at 24 sub-steps)
+            z, res, ev, moved = self._solve(z, P, mj)
+            self._ev_cache = (z, ev)
+            self.unsettled += 1
         self.max_residual = max(self.max_residual, res)
         if res > 1e-6:
             self.unconverged += 1

@@ -91,7 +91,7 @@ class MechanicsParams:
     contact_smoothing: float = 5e-5
     segment_mass: float = 0.0025
     nt_threshold: float = 0.005
-    substeps_per_segment: int = 3
+    substeps_per_segment: int = 6
     extend_substeps: int = 1
     base_speed: float = 0.005
     fjm_speed: float = 0.005

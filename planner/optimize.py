@@ -1642,6 +1642,7 @@ class ChainNLP:
         delta = float(trust) if seq else None
         merit = None
         start_feasible = True
+        lazy_start = False
         if seq:
             fm.mu = self.mu0
             # a start projected onto a new partition is usually infeasible (tip, walls):
@@ -1653,8 +1654,12 @@ class ChainNLP:
             # the start's true merit only matters for a feasible start (an infeasible
             # one accepts the first feasible solve): not evaluated otherwise (the true
             # force costs 4-160 ms per evaluation)
-            merit = (self._true_merit(x, P_reg, fpar, partition) if start_feasible
-                     else float("nan"))
+            # a screening solve may skip the start's merit (``screen_start_merit``
+            # False, effort "fast"): its result is then accepted like a restoration
+            lazy_start = (start_feasible and fparams is not None and max_outer == 1
+                          and not self.screen_start_merit)
+            merit = (self._true_merit(x, P_reg, fpar, partition)
+                     if start_feasible and not lazy_start else float("nan"))
         outer_done = 0
         relin = False
         trials: list = []     # (model merit, true merit, step rad) of every trial step
@@ -1710,10 +1715,11 @@ class ChainNLP:
                 trials.append((pred, new_merit, step))
             pred_red = merit - pred
             act_red = merit - new_merit
-            if not start_feasible or (act_red >= 0.1 * max(pred_red, 0.0)
-                                      and act_red >= -1e-9):
-                restored = not start_feasible
+            if not start_feasible or lazy_start or (act_red >= 0.1 * max(pred_red, 0.0)
+                                                    and act_red >= -1e-9):
+                restored = not start_feasible or lazy_start
                 start_feasible = True
+                lazy_start = False
                 x, P_reg, lb, ub, key = x_try, P_t, lb_t, ub_t, key_t
                 merit = new_merit
                 b0 = b_new
@@ -1760,6 +1766,10 @@ class ChainNLP:
     #: initial proximal weight (mN/rad^2) and merit tolerance (mN) of the sequential loop
     mu0 = 3e3
     tol_merit = 0.05
+    #: a screening solve (one linearisation given by ``fparams``) from a feasible start
+    #: simulates the start too and keeps it if the solve's result is worse; False (effort
+    #: "fast", set by :func:`optimize`) accepts the result without that simulation
+    screen_start_merit = True
 
     def _true_merit(self, x, P_reg, fpar, partition=None, keep: bool = False) -> float:
         """Objective with the true (not linearised) force of a sequential model (at the
@@ -1886,15 +1896,19 @@ def partition_neighbours(partition, max_len: int) -> list[tuple[int, ...]]:
 
 
 def local_partition_search(nlp: ChainNLP, best: SolveRecord, seen: dict, strategy: str,
-                           max_len: int, fparams=None, rounds: int = 2, progress=None):
+                           max_len: int, fparams=None, rounds: int = 2, progress=None,
+                           max_candidates: int | None = None):
     """First-improvement local search over partitions from ``best``: merge, split and
-    shift moves (:func:`partition_neighbours`), each a warm-started screening solve
-    (one linearisation, ``fparams``).  ``seen`` maps partition -> SolveRecord and is
+    shift moves (:func:`partition_neighbours`, in that order), each a warm-started
+    screening solve (one linearisation, ``fparams``); at most ``max_candidates`` new
+    neighbours per round (None: all).  ``seen`` maps partition -> SolveRecord and is
     updated.  Returns (best record, number of new solves)."""
     n_new = 0
     for rnd in range(max(0, int(rounds))):
         improved = False
         todo = [q for q in partition_neighbours(best.partition, max_len) if q not in seen]
+        if max_candidates is not None:
+            todo = todo[:max(0, int(max_candidates))]
         for i, q in enumerate(todo):
             if q in seen:
                 continue
@@ -2016,13 +2030,26 @@ def verify_plan(problem, bends, *, tol: float = 2e-5) -> dict:
             "violations": viol, "points": fk.points}
 
 
+#: Effort levels of :func:`optimize` (``jsnake plan --effort``): what each changes from
+#: the defaults.  "full" (default) is the search that gives the best plans measured;
+#: "fast" trades force for time (``bench/plan.md``, "Effort"): one warm start (the one
+#: the simulation predicts lower, one segment per cycle), at most ``local_max`` partitions
+#: of the local search, ``max_outer`` linearisations of the refinement, and screening
+#: solves that do not simulate their start (``ChainNLP.screen_start_merit``).
+EFFORTS: dict[str, dict] = {
+    "full": {},
+    "fast": {"second_start": False, "max_outer": 1, "local_max": 6,
+             "screen_start_merit": False},
+}
+
+
 def optimize(problem, search_result=None, mode: str = "fjm", solver: str = "ipopt", *,
              strategy: str | None = None, partitions="dp", max_cycle_segments: int = 4,
              weights: Weights | None = None, force_model: ForceModel | None = None,
              solver_options: dict | None = None, warm_bends=None, simulate: bool = True,
              raise_on_failure: bool = True, progress=None, nlp: ChainNLP | None = None,
              refine_top: int | None = None, local_rounds: int | None = None,
-             max_outer: int | None = None) -> OptimizeResult:
+             max_outer: int | None = None, effort: str = "full") -> OptimizeResult:
     """Optimise bends, cycle partition and FJM order of a plan (module docstring).
 
     Parameters
@@ -2045,6 +2072,8 @@ def optimize(problem, search_result=None, mode: str = "fjm", solver: str = "ipop
         ``max_outer``, else 10).
     local_rounds : rounds of the partition local search after the DP (default 1 in
         2D, 0 in 3D).
+    effort : "full" (default) or "fast" (:data:`EFFORTS`: fewer simulations, plans
+        that may have a higher predicted force; explicit arguments above win).
     weights, force_model, solver_options : see :class:`Weights`, :class:`ForceModel`.
     simulate : run the mechanics simulation of the chosen plan (``predicted``).
     raise_on_failure : raise SolveFailedError (default) or return status "failed".
@@ -2057,6 +2086,9 @@ def optimize(problem, search_result=None, mode: str = "fjm", solver: str = "ipop
     say = progress or (lambda _m: None)
     if mode not in ("fjm", "tdcr"):
         raise BadInputError(f"--mode must be 'fjm' or 'tdcr', not {mode!r}.")
+    if effort not in EFFORTS:
+        raise BadInputError(f"--effort must be one of {', '.join(EFFORTS)}, not {effort!r}.")
+    eff = EFFORTS[effort]
     if warm_bends is None and search_result is not None:
         warm_bends = warm_bends_from_search(problem, search_result)
     if warm_bends is None:
@@ -2067,6 +2099,7 @@ def optimize(problem, search_result=None, mode: str = "fjm", solver: str = "ipop
         nlp = ChainNLP(problem, n, mode=mode, solver=solver, solver_options=solver_options,
                        force_model=force_model, weights=weights, near_bends=warm_bends)
     nlp.force_model.reset()       # the same answer as in a fresh process
+    nlp.screen_start_merit = bool(eff.get("screen_start_merit", True))
     warm_source = "search" if search_result is not None else "given"
     fm0 = nlp.force_model
     other_start = None
@@ -2123,7 +2156,8 @@ def optimize(problem, search_result=None, mode: str = "fjm", solver: str = "ipop
     if refine_top is None:
         refine_top = getattr(fm, "refine_top", 2)
     if max_outer is None:
-        max_outer = getattr(fm, "max_outer", 10)
+        max_outer = eff.get("max_outer", getattr(fm, "max_outer", 10))
+    local_max = eff.get("local_max")
     if local_rounds is None:      # 3D solves cost ~10x more and use the stand-in model
         local_rounds = 1 if problem.dim == 2 else 0
 
@@ -2154,7 +2188,8 @@ def optimize(problem, search_result=None, mode: str = "fjm", solver: str = "ipop
         if best is not None and rounds > 0 and partitions == "dp":
             seen = {r.partition: r for r in mine}
             best, n_ls = local_partition_search(nlp, best, seen, first, kmax, fpar0,
-                                                rounds=rounds, progress=progress)
+                                                rounds=rounds, progress=progress,
+                                                max_candidates=local_max)
             records.extend(r for r in seen.values() if r not in records)
             screened = sorted([r for r in seen.values() if r.success], key=lambda r: r.total)
             say(f"local search over partitions: {n_ls} more candidates, best "
@@ -2178,7 +2213,8 @@ def optimize(problem, search_result=None, mode: str = "fjm", solver: str = "ipop
         return best, refined
 
     best, refined = explore(warm_bends, warm_source, local_rounds)
-    if other_start is not None and getattr(fm, "second_start", False):
+    if other_start is not None and getattr(fm, "second_start", False) \
+            and eff.get("second_start", True):
         r2 = getattr(fm, "second_local_rounds", None)
         best2, refined2 = explore(other_start[1], other_start[0],
                                   local_rounds if r2 is None else r2)
@@ -2202,6 +2238,7 @@ def optimize(problem, search_result=None, mode: str = "fjm", solver: str = "ipop
         "candidates": [r.summary() for r in records],
         "model_agreement": _agreement_summary(records),
         "warm_start": warm_source,
+        "effort": effort,
     }
     if hasattr(fm, "stats"):
         solver_info["force_model_stats"] = dict(fm.stats)

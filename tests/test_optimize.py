@@ -444,3 +444,45 @@ def test_simulation_pool_gives_the_same_predictions_as_the_calling_process():
         assert p.strategy == s
         assert p.metrics["peak_wall_force_n"] == want.metrics["peak_wall_force_n"]
         assert p.forces == want.forces
+
+
+# --------------------------------------------------------------------------- effort
+def test_fast_effort_gives_a_verified_plan_with_fewer_simulations():
+    """``effort="fast"`` (one warm start, at most 6 local-search partitions, one
+    refinement step, screening without the start's simulation) on s_sharp: a plan that
+    passes the independent check, recorded as "fast", from fewer simulations than the
+    default; after the discrete choices (the naive plan competes) its simulated peak is
+    not above the naive plan's."""
+    prob = problem("s_sharp")
+    full = optimised("s_sharp")
+    fast = O.optimize(prob, simulate=False, effort="fast")
+    assert fast.status == "optimal" and fast.solver["effort"] == "fast"
+    assert full.solver["effort"] == "full"
+    independent_check(prob, fast)
+    n_fast = fast.solver["force_model_stats"]["simulations"]
+    n_full = full.solver["force_model_stats"]["simulations"]
+    assert n_fast < n_full, (n_fast, n_full)
+    th, g, cyc, _ = O.naive_plan(prob)
+    naive = O.predict(prob, th, g, cyc, mode="fjm", strategy="ES1", record_rects=False)
+    res = O.choose_by_simulation(prob, fast)
+    assert (res.predicted.metrics["peak_wall_force_n"]
+            <= naive.metrics["peak_wall_force_n"] + 1e-9)
+
+
+def test_unknown_effort_is_bad_input():
+    with pytest.raises(BadInputError, match="--effort must be one of full, fast"):
+        O.optimize(problem("c_gentle"), simulate=False, effort="slow")
+
+
+def test_local_search_cap_limits_the_new_candidates():
+    """``max_candidates`` caps the neighbours one round solves (c_gentle reference bends,
+    the 12-slot chain's 11 merges cut to 3)."""
+    prob = problem("c_gentle")
+    ref = np.asarray(prob.reference_bends(), float)
+    nlp = O.ChainNLP(prob, len(ref), force_model=O.ClearanceForceModel())
+    best = nlp.solve((1,) * len(ref), "ES1", ref)
+    seen = {best.partition: best}
+    _b, n_new = O.local_partition_search(nlp, best, seen, "ES1", 4, rounds=1,
+                                         max_candidates=3)
+    assert n_new == 3 and len(seen) == 4
+    assert len(O.partition_neighbours(best.partition, 4)) == 11

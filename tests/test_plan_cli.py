@@ -158,3 +158,21 @@ def test_solver_options_parse_nested_keys_and_reject_bad_ones(tmp_path, capsys):
     rc = main(["plan", str(ROOT / "problems" / "c_gentle.toml"), "-o",
                str(tmp_path / "p.json"), "--solver-option", "oops"])
     assert rc == 2 and not (tmp_path / "p.json").exists()
+
+
+def test_effort_is_recorded_in_the_plan_file(tmp_path, capsys):
+    """``--effort fast`` reaches the optimiser and the plan file says so
+    (``solver.optimize.effort``); an unknown effort exits 2 and writes nothing."""
+    out = tmp_path / "plan.json"
+    rc = main(["plan", str(ROOT / "problems" / "c_gentle.toml"), "-o", str(out),
+               "--effort", "fast"])
+    assert rc == 0
+    plan = read_plan(out)
+    assert plan["solver"]["optimize"]["effort"] == "fast"
+    assert plan["solver"]["optimize"]["result"] == "optimal"
+    bad = tmp_path / "bad.json"
+    with pytest.raises(SystemExit) as exc:
+        main(["plan", str(ROOT / "problems" / "c_gentle.toml"), "-o", str(bad),
+              "--effort", "slow"])
+    assert exc.value.code == 2 and not bad.exists()
+    assert "--effort" in capsys.readouterr().err

@@ -23,6 +23,11 @@ on stderr, in the summary (WARNING lines), in ``solver.optimize`` (``status`` /
 ``--on-optimize-failure fail`` exits 1 and writes nothing.  ``predicted`` carries both
 modes' forces of the planned path (the plan's mode, plus ``tendon_only`` or ``fjm``, and
 ``compare``), so the preview and the summary compare them without re-simulating.
+
+``--effort fast`` runs the optimiser's cheaper search (``planner.optimize.EFFORTS``: one
+warm start, a capped partition local search, one refinement step); the default ``full``
+is the search that gave the lowest predicted forces (``bench/plan.md``, "Effort").  The
+plan records it in ``solver.optimize.effort``.
 """
 
 from __future__ import annotations
@@ -158,6 +163,12 @@ def _optimize_arguments(p) -> None:
     p.add_argument("--partitions", choices=["dp", "single", "exhaustive"], default="dp",
                    help="cycle partitions tried: DP candidates (default), one segment per "
                         "cycle, or every composition (slow; for measurement)")
+    p.add_argument("--effort", choices=["full", "fast"], default="full",
+                   help="optimiser effort: full (default: the search that gave the lowest "
+                        "predicted forces measured) or fast (one warm start, a shorter "
+                        "partition search, one refinement step: about half the time, plans "
+                        "with up to ~1.6x the predicted peak force, bench/plan.md); recorded "
+                        "in solver.optimize.effort")
     p.add_argument("--on-optimize-failure", choices=["search-path", "fail"],
                    default="search-path",
                    help="when no optimised plan passes the independent check: plan the "
@@ -218,7 +229,7 @@ def _optimise_and_predict(ctx, O, strategy, opts, policy):
                          strategy=strategy or "ES1", partitions=a.partitions,
                          max_cycle_segments=a.max_cycle_segments, simulate=False,
                          solver_options=opts or None, progress=progress,
-                         raise_on_failure=False)
+                         raise_on_failure=False, effort=getattr(a, "effort", "full"))
     except SolveFailedError as exc:       # e.g. the solver plugin raised
         res = None
         failure = {"status": exc.diagnostics.get("status", "failed"), "message": exc.message}
@@ -294,6 +305,7 @@ def stage_optimize(ctx: PlanContext) -> None:
         workers = pool.workers
     res.solver["simulate_time_s"] = time.perf_counter() - t0
     res.solver["policy_on_failure"] = policy
+    res.solver.setdefault("effort", getattr(a, "effort", "full"))
     res.solver["simulation_workers"] = workers
     res.solver["simulations"] = {k: (round(v, 6) if isinstance(v, float) else v)
                                  for k, v in O.PREDICT_STATS.items()}

@@ -1306,13 +1306,27 @@ def model_agreement(problem, mode: str = "fjm", *, steps_deg=(1.0, 3.0), n_dirs:
 
 
 # =========================================================================== the NLP
-def _solver_options(solver: str, opts: dict | None, warm: bool, expand: bool = True) -> dict:
+def _solver_options(solver: str, opts: dict | None, warm, expand: bool = True) -> dict:
     o: dict = {"print_time": False, "expand": bool(expand)}
     if solver == "ipopt":
         o["ipopt"] = {"print_level": 0, "sb": "yes", "tol": 1e-8, "constr_viol_tol": 1e-7,
                       "acceptable_tol": 1e-6, "max_iter": 1000}
-        if warm:
+        if warm == "dual":
+            # a re-solve after a region re-assignment, from the previous solution and its
+            # multipliers (the constraint structure is the same; bounds and parameters moved)
+            o["ipopt"].update({"mu_init": 1e-6, "warm_start_init_point": "yes",
+                               "warm_start_bound_push": 1e-6, "warm_start_mult_bound_push": 1e-6,
+                               "warm_start_bound_frac": 1e-6, "warm_start_slack_bound_push": 1e-6,
+                               "warm_start_slack_bound_frac": 1e-6})
+        elif warm:
             o["ipopt"].update({"mu_init": 1e-4, "warm_start_init_point": "no"})
+        else:
+            # a cold start (the first solve of a built NLP): the adaptive barrier update
+            # needs 35-50 % fewer iterations on the serpentine curve (12-200 segments, same
+            # objectives; bench/plan.md "Solve time against path length"); the warm
+            # solves keep the monotone update from a small mu_init (adaptive measured no
+            # fewer iterations there: 5 paper channels, 4624 vs 5090 in all)
+            o["ipopt"]["mu_strategy"] = "adaptive"
     elif solver == "sqpmethod":
         o.update({"qpsol": "qrqp", "print_header": False, "print_iteration": False,
                   "print_status": False, "max_iter": 200, "convexify_strategy": "regularize",
@@ -1671,6 +1685,7 @@ class ChainNLP:
             x_try = x.copy()
             P_t, lb_t, ub_t, key_t = P_reg, lb, ub, key
             ok = False
+            sol = None
             for rounds in range(max_reassign + 1):  # noqa: B007
                 p = np.concatenate([P_t.reshape(-1, order="F"), np.ravel(fpar)])
                 out = self._eval(x=x_try, p=p)
@@ -1678,9 +1693,12 @@ class ChainNLP:
                 # no trust region until the iterate is feasible (restoration step)
                 lbx, ubx, lbg, ubg = self._bounds(partition, lb_t, ub_t, center=b0,
                                                   radius=delta if start_feasible else None)
-                solver, _ = self._solver(warm)
+                dual = (sol is not None and self.dual_resolve
+                        and self.solver_name == "ipopt")
+                solver, _ = self._solver("dual" if dual else warm)
                 t0 = time.perf_counter()
-                sol = solver(x0=x_try, p=p, lbx=lbx, ubx=ubx, lbg=lbg, ubg=ubg)
+                kw = {"lam_x0": sol["lam_x"], "lam_g0": sol["lam_g"]} if dual else {}
+                sol = solver(x0=x_try, p=p, lbx=lbx, ubx=ubx, lbg=lbg, ubg=ubg, **kw)
                 t_total += time.perf_counter() - t0
                 st = solver.stats()
                 iters += int(st.get("iter_count", 0) or 0)
@@ -1770,6 +1788,11 @@ class ChainNLP:
     #: simulates the start too and keeps it if the solve's result is worse; False (effort
     #: "fast", set by :func:`optimize`) accepts the result without that simulation
     screen_start_merit = True
+    #: a re-solve after a region re-assignment starts from the previous solution's
+    #: multipliers too (IPOPT warm_start_init_point, mu_init 1e-6).  Measured: serpentine
+    #: 200 segments 110 -> 46 iterations in 3 solves (361 -> 170 ms); 5 paper channels
+    #: 4624 -> 4073 iterations per jsnake plan in all, the same plans and peaks
+    dual_resolve = True
 
     def _true_merit(self, x, P_reg, fpar, partition=None, keep: bool = False) -> float:
         """Objective with the true (not linearised) force of a sequential model (at the

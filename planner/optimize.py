@@ -104,7 +104,15 @@ Formulation
   the same plans and peaks, 0-10 fewer full simulations per ``jsnake plan``); the
   finite-difference resumes of one linearisation can be dealt to forked workers
   (``SimulatedForceModel.fd_workers``, off by default: no gain measured on the shared
-  2-core machine).
+  2-core machine).  The simulation of an accepted trust-region step keeps its per-cycle
+  checkpoints, so the linearisation about it needs no base run of its own (s_sharp: 2
+  base runs instead of 8).  IPOPT's cold solves use the adaptive barrier update and a
+  re-solve after a region re-assignment starts from the previous multipliers
+  (``ChainNLP.dual_resolve``).
+* **Effort.**  ``effort="fast"`` (:data:`EFFORTS`, ``jsnake plan --effort fast``) is an
+  explicit budget that trades force for time: one warm start, a capped local search,
+  one refinement step; the default "full" is the search that gave the best plans
+  (``bench/plan.md``, "Effort", both measured).
 """
 
 from __future__ import annotations
@@ -1325,7 +1333,7 @@ def _solver_options(solver: str, opts: dict | None, warm, expand: bool = True) -
             # needs 35-50 % fewer iterations on the serpentine curve (12-200 segments, same
             # objectives; bench/plan.md "Solve time against path length"); the warm
             # solves keep the monotone update from a small mu_init (adaptive measured no
-            # fewer iterations there: 5 paper channels, 4624 vs 5090 in all)
+            # fewer iterations there: 5 paper channels, 5090 vs 4883 in all)
             o["ipopt"]["mu_strategy"] = "adaptive"
     elif solver == "sqpmethod":
         o.update({"qpsol": "qrqp", "print_header": False, "print_iteration": False,
@@ -1791,7 +1799,7 @@ class ChainNLP:
     #: a re-solve after a region re-assignment starts from the previous solution's
     #: multipliers too (IPOPT warm_start_init_point, mu_init 1e-6).  Measured: serpentine
     #: 200 segments 110 -> 46 iterations in 3 solves (361 -> 170 ms); 5 paper channels
-    #: 4624 -> 4073 iterations per jsnake plan in all, the same plans and peaks
+    #: 4883 -> 4073 iterations per jsnake plan in all, the same plans and peaks
     dual_resolve = True
 
     def _true_merit(self, x, P_reg, fpar, partition=None, keep: bool = False) -> float:
@@ -2644,10 +2652,13 @@ def choose_by_simulation(problem, result: OptimizeResult, strategies=None, *,
         return result
     table = []
     _, part, nb, th, g, _s, _c = best
+    # the other FJM orders are simulated with the body rectangles (lambda_FTL): the
+    # winner's prediction is then the plan's own (measured 55 vs 48 ms per simulation,
+    # and the winner needs no second run; every paper channel's winner is ES2..ES4)
     for s_ in strategies[1:] if fjm else []:
         prefetch(problem, th, g, cycles_from_bends(nb, part, problem.dim,
                                                    strategy_order(s_, nf)),
-                 mode="fjm", strategy=s_, record_rects=False)
+                 mode="fjm", strategy=s_, record_rects=True)
     if companion:
         if fjm:
             prefetch(problem, th, g, _c, mode="tdcr")
@@ -2667,7 +2678,7 @@ def choose_by_simulation(problem, result: OptimizeResult, strategies=None, *,
             cycles = cycles_from_bends(nb, part, problem.dim, order)
             t0 = time.perf_counter()
             pred = predict(problem, th, g, cycles, mode="fjm", strategy=s_,
-                           record_rects=False)
+                           record_rects=True)
             sc, peak, mean, _dur = score(pred, part)
             table.append({"strategy": s_, "peak_mN": peak, "mean_mN": mean,
                           "time_s": time.perf_counter() - t0})

@@ -106,10 +106,26 @@ def _plans(progress, repeats):
             rt = O.choose_by_simulation(prob, O.optimize(prob, sr, mode="tdcr",
                                                          simulate=False))
             tdcr_opt = _peak_mean(rt.predicted)
+        fast = None
+        if prob.dim == 2:
+            # the fast effort (jsnake plan --effort fast), timed like the default below:
+            # from an empty simulation memo
+            O._PREDICT_CACHE.clear()
+            t0 = time.process_time()
+            rfast = O.optimize(prob, sr, simulate=False, effort="fast")
+            t_fast = time.process_time() - t0
+            rfast = O.choose_strategy(prob, rfast)
+            fast = {"peak": _peak_mean(rfast.predicted)[0], "cpu": t_fast,
+                    "sims": rfast.solver.get("force_model_stats", {}).get("simulations"),
+                    "partition": list(rfast.partition), "strategy": rfast.strategy}
+        cpu_full = []
         for _ in range(repeats):
+            O._PREDICT_CACHE.clear()
             t0 = time.perf_counter()
+            c0 = time.process_time()
             res = O.optimize(prob, sr, simulate=False)
             times.append(time.perf_counter() - t0)
+            cpu_full.append(time.process_time() - c0)
             solve_t.append(res.solver["solve_time_s"])
             build_t.append(res.solver["build_time_s"])
         t0 = time.perf_counter()
@@ -134,13 +150,15 @@ def _plans(progress, repeats):
                      "naive_dur": naive_dur, "dur": dur, "opt_time": times,
                      "solve": solve_t, "build": build_t, "n_solves": res.solver["n_solves"],
                      "sim_time": sim_t, "force_model": res.solver["force_model"],
-                     "strategies": res.solver.get("strategies", [])})
+                     "strategies": res.solver.get("strategies", []),
+                     "fast": fast, "cpu_full": cpu_full})
     return rows
 
 
 #: ``jsnake plan`` configurations timed in fresh processes: label -> (extra args, env)
 CLI_CONFIGS = (
     ("default", (), {}),
+    ("--effort fast", ("--effort", "fast"), {}),
 )
 
 
@@ -304,7 +322,7 @@ def _scaling(progress, sizes):
             ts.append(rec.solve_time_s)
             its.append(rec.iterations)
         rows.append((n, nlp.nxv, nlp.ng, build, _med(ts), _spread(ts), int(_med(its)),
-                     rec.status, len(part)))
+                     rec.status, len(part), 1 + rec.reassignments))
         progress(f"scaling n={n}: {_med(ts) * 1e3:.0f} ms, {rec.status}")
     return rows
 
@@ -437,6 +455,25 @@ def run(args, progress) -> str:
         L.append(f"| {name} | {label} | {_med(ts):.2f} [{lo:.2f}-{hi:.2f}] | "
                  f"{_fmt(_med([r[1] for r in rs]), 2)} | {st('optimize')} | "
                  f"{st('nlp_build')} | {st('nlp_solves')} | {st('simulations')} |")
+    L += ["", "## Effort (`jsnake plan --effort full|fast`)", "",
+          "The default (full) against the fast budget (`planner.optimize.EFFORTS`: one warm "
+          "start, at most 6 local-search partitions, one refinement step, screening solves "
+          "without the start's simulation), per 2D problem: the chosen plan's simulated "
+          "peak after the discrete choices and the CPU time of `optimize` (s, in-process, "
+          "from an empty simulation memo).  c_sharp and s_gentle are evaluation-only: the "
+          "fast budget was chosen on c_gentle, s_sharp and spiral_sharp.", "",
+          "| problem | full peak mN | fast peak mN | fast / full | full optimise CPU s | "
+          "fast optimise CPU s | simulations full -> fast | fast partition, strategy |",
+          "|---|---|---|---|---|---|---|---|"]
+    for r in plans:
+        f = r.get("fast")
+        if not f:
+            continue
+        opk = r["opt"][0]
+        L.append(f"| {r['name']} | {_fmt(opk)} | {_fmt(f['peak'])} | "
+                 f"{_fmt(f['peak'] / opk if opk else float('nan'), 2)} | "
+                 f"{_med(r['cpu_full']):.2f} | {f['cpu']:.2f} | {r['sims']} -> {f['sims']} | "
+                 f"{f['partition']} {f['strategy']} |")
     L += ["", "## Solvers by name (c_gentle, one segment per cycle, from the reference "
           "bends)", "", "| force model | solver | status | iterations | solve ms | "
           "objective |", "|---|---|---|---|---|---|"]
@@ -465,13 +502,18 @@ def run(args, progress) -> str:
     L += ["", "## Solve time against path length", "",
           "Serpentine 20 mm channel traced by an n-segment chain (0, 0, +10 x 4, 0, 0, "
           "-10 x 4 deg, repeated), DP partition, clearance force model, from the reference "
-          "bends; median of 3 solves.", "",
+          "bends; median of 3 solves.  'IPOPT solves' = 1 + the region re-assignments "
+          "(the solution moved sample points to other tube samples' regions, so the NLP is "
+          "solved again from it, with its multipliers); iterations are summed over them.  "
+          "Cold solves use IPOPT's adaptive barrier update, re-solves a warm start from the "
+          "previous multipliers (before this change: 30 / 35 / 33 / 36 / 48 / 110 "
+          "iterations, 200 segments 361 ms).", "",
           "| segments | variables | constraints | build s | solve ms [min-max] | "
-          "iterations | ms / iteration | cycles | status |",
-          "|---|---|---|---|---|---|---|---|---|"]
-    for n, nv, ng, b, t, (lo, hi), it, st, nc in scal:
+          "iterations | IPOPT solves | ms / iteration | cycles | status |",
+          "|---|---|---|---|---|---|---|---|---|---|"]
+    for n, nv, ng, b, t, (lo, hi), it, st, nc, ns in scal:
         L.append(f"| {n} | {nv} | {ng} | {b:.2f} | {t * 1e3:.0f} [{lo * 1e3:.0f}-{hi * 1e3:.0f}] "
-                 f"| {it} | {t * 1e3 / max(it, 1):.2f} | {nc} | {st} |")
+                 f"| {it} | {ns} | {t * 1e3 / max(it, 1):.2f} | {nc} | {st} |")
     L += ["", f"Total benchmark time {time.perf_counter() - t_all:.0f} s.", ""]
     _LAST.update({"plans": plans, "cli": cli, "scaling": scal})
     return "\n".join(L)
@@ -488,6 +530,9 @@ def summary_lines() -> list[str]:
     for name, label, rs in _LAST.get("cli", []):
         if label == CLI_CONFIGS[0][0]:
             out.append(f"- `jsnake plan {name}`: {_med([r[0] for r in rs]):.2f} s wall")
+        elif label == "--effort fast":
+            out.append(f"- `jsnake plan {name} --effort fast`: "
+                       f"{_med([r[0] for r in rs]):.2f} s wall")
     return out
 
 
@@ -496,7 +541,7 @@ def cost_curve() -> list[dict]:
     (hook documented in planner/benchmarks/__init__.py; added by the preview engineer)."""
     seg_mm = 15.0
     out = []
-    for n, _nv, _ng, build, t, (lo, hi), _it, _st, _nc in _LAST.get("scaling", []):
+    for n, _nv, _ng, build, t, (lo, hi), _it, _st, _nc, _ns in _LAST.get("scaling", []):
         out.append({"series": "plan: NLP solve", "length_mm": n * seg_mm, "cost": t,
                     "lo": lo, "hi": hi, "cost_unit": "s"})
         out.append({"series": "plan: NLP build", "length_mm": n * seg_mm, "cost": build,

@@ -101,8 +101,13 @@ def test_sensitivity_counts_and_decided_cells():
                "paper": "NT", "model_mN": 0.0, "within_sd": True, "ratio": None}]
     rows_b = [dict(rows_a[0], model_mN=140.0, within_sd=False, ratio=1.4),
               dict(rows_a[1], model_mN=30.0, within_sd=False)]
-    assert cal._count(rows_a) == {"n_num": 1, "sd": 1, "x15": 1, "n_nt": 1, "nt": 1}
-    assert cal._count(rows_b) == {"n_num": 1, "sd": 0, "x15": 1, "n_nt": 1, "nt": 0}
+    assert cal._count(rows_a) == {"n_num": 1, "sd": 1, "x15": 1, "n_nt": 1, "nt": 1,
+                                  "n_num_t": 1, "sd_t": 1, "x15_t": 1}
+    assert cal._count(rows_b) == {"n_num": 1, "sd": 0, "x15": 1, "n_nt": 1, "nt": 0,
+                                  "n_num_t": 1, "sd_t": 0, "x15_t": 1}
+    # a miss beyond a factor 1.5 counts in neither
+    rows_c = [dict(rows_a[0], model_mN=151.0, within_sd=False, ratio=1.51)]
+    assert cal._count(rows_c)["x15"] == 0 and cal._count(rows_c)["x15_t"] == 0
     dec = cal._decides([{"rows": rows_a}, {"rows": rows_b}])
     assert dec == ["X middle 2 Tendon (95 .. 140 mN)", "X top 3 ES1 (NT .. 30 mN)"]
     assert cal._decides([{"rows": rows_a}, {"rows": rows_a}]) == []
@@ -116,3 +121,19 @@ def test_calibrate_sensitivity_and_report_only_are_exclusive(capsys, tmp_path):
     err = capsys.readouterr().err
     assert rc == 2 and "exclusive" in err and "Traceback" not in err
     assert not out.exists()
+
+
+def test_sensitivity_study_zero_offset_reproduces_the_shipped_cells():
+    # a ring moved by 0 mm is the problem rebuilt in memory (problem_from_dict): the same
+    # cells as the shipped problem file, and the rendered report has its table
+    from planner.mechanics import load_params
+    params = load_params()
+    unk = cal.Unknown("middle_ring", "middle ring offset (mm)", (0.0,), "ring", ring="middle")
+    study = cal.sensitivity_study(params, cal.load_scenarios(), unknowns=(unk,))
+    assert [r["key"] for r in study] == ["shipped", "middle_ring"]
+    shipped, moved = study
+    assert moved["counts"] == shipped["counts"] and shipped["counts"]["n_num"] == 20
+    assert [r["model_mN"] for r in moved["rows"]] == [r["model_mN"] for r in shipped["rows"]]
+    md = cal.render_sensitivity(study, params, unknowns=(unk,))
+    assert "## middle ring offset (mm)" in md and "Shipped model:" in md
+    assert "Cells whose verdict changes over this range: none." in md

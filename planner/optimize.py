@@ -2069,7 +2069,7 @@ def verify_plan(problem, bends, *, tol: float = 2e-5) -> dict:
 #: solves that do not simulate their start (``ChainNLP.screen_start_merit``).
 EFFORTS: dict[str, dict] = {
     "full": {},
-    "fast": {"second_start": False, "max_outer": 1, "local_max": 6,
+    "fast": {"second_start": False, "max_outer": 1, "local_max": 4,
              "screen_start_merit": False},
 }
 

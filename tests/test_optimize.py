@@ -448,7 +448,7 @@ def test_simulation_pool_gives_the_same_predictions_as_the_calling_process():
 
 # --------------------------------------------------------------------------- effort
 def test_fast_effort_gives_a_verified_plan_with_fewer_simulations():
-    """``effort="fast"`` (one warm start, at most 6 local-search partitions, one
+    """``effort="fast"`` (one warm start, at most 4 local-search partitions, one
     refinement step, screening without the start's simulation) on s_sharp: a plan that
     passes the independent check, recorded as "fast", from fewer simulations than the
     default; after the discrete choices (the naive plan competes) its simulated peak is

@@ -457,7 +457,8 @@ def run(args, progress) -> str:
                  f"{st('nlp_build')} | {st('nlp_solves')} | {st('simulations')} |")
     L += ["", "## Effort (`jsnake plan --effort full|fast`)", "",
           "The default (full) against the fast budget (`planner.optimize.EFFORTS`: one warm "
-          "start, at most 6 local-search partitions, one refinement step, screening solves "
+          f"start, at most {O.EFFORTS['fast']['local_max']} local-search partitions, one "
+          "refinement step, screening solves "
           "without the start's simulation), per 2D problem: the chosen plan's simulated "
           "peak after the discrete choices and the CPU time of `optimize` (s, in-process, "
           "from an empty simulation memo).  c_sharp and s_gentle are evaluation-only: the "

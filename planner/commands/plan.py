@@ -166,9 +166,9 @@ def _optimize_arguments(p) -> None:
     p.add_argument("--effort", choices=["full", "fast"], default="full",
                    help="optimiser effort: full (default: the search that gave the lowest "
                         "predicted forces measured) or fast (one warm start, a shorter "
-                        "partition search, one refinement step: about half the time, plans "
-                        "with up to ~1.6x the predicted peak force, bench/plan.md); recorded "
-                        "in solver.optimize.effort")
+                        "partition search, one refinement step: about a third of the time; "
+                        "on the paper channels 0.97-1.22x the full effort's predicted peak, "
+                        "bench/plan.md); recorded in solver.optimize.effort")
     p.add_argument("--on-optimize-failure", choices=["search-path", "fail"],
                    default="search-path",
                    help="when no optimised plan passes the independent check: plan the "

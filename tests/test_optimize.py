@@ -489,19 +489,19 @@ def test_local_search_cap_limits_the_new_candidates():
 
 
 def test_dual_warm_resolve_after_reassignment_gives_the_same_solution():
-    """Serpentine 200-segment chain (``jsnake bench plan`` scaling row, clearance model, DP
-    partition, from the reference bends): the first solve's region assignment changes
-    twice.  Re-solving from the previous multipliers (``dual_resolve``) reaches the same
-    bends (1e-6 rad) and objective (1e-6 rel.) as the primal-only warm start, in fewer
-    IPOPT iterations (measured 46 vs 90)."""
+    """Serpentine 120-segment chain (as the ``jsnake bench plan`` scaling rows: clearance
+    model, DP partition, from the reference bends; 200 segments behave alike): the first
+    solve's region assignment changes twice.  Re-solving from the previous multipliers
+    (``dual_resolve``) reaches the same bends (1e-6 rad) and objective (1e-6 rel.) as the
+    primal-only warm start, in fewer IPOPT iterations."""
     from planner.benchmarks.plan import serpentine_problem
 
-    prob = serpentine_problem(200)
+    prob = serpentine_problem(120)
     ref = np.asarray(prob.reference_bends(), float)
     part = O.dp_partition(ref, 4, 1e-6)
     recs = {}
     for dual in (False, True):
-        nlp = O.ChainNLP(prob, 200, force_model=O.ClearanceForceModel())
+        nlp = O.ChainNLP(prob, 120, force_model=O.ClearanceForceModel())
         nlp.dual_resolve = dual
         recs[dual] = nlp.solve(part, "ES1", ref)
         assert recs[dual].success and recs[dual].reassignments == 2

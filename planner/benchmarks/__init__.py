@@ -17,4 +17,4 @@ and spreads (the machines are noisy), never single timings.
 """
 
 #: Benchmarks in the order ``jsnake bench all`` runs them.
-NAMES = ("search", "mechanics", "plan", "hw", "twin")
+NAMES = ("search", "mechanics", "plan", "plan-study", "hw", "twin")

@@ -15,7 +15,7 @@ from ..fileio import atomic_write_text, check_output_dir
 def _available() -> dict:
     mods = {}
     for name in NAMES:
-        modname = f"planner.benchmarks.{name}"
+        modname = f"planner.benchmarks.{name.replace('-', '_')}"
         try:
             mods[name] = importlib.import_module(modname)
         except ModuleNotFoundError as exc:
@@ -60,7 +60,7 @@ def run(args) -> int:
         _progress(f"running {name} ...")
         t0 = time.perf_counter()
         md = mods[name].run(args, _progress)
-        target = out / f"{name}.md"
+        target = out / f"{name.replace('-', '_')}.md"
         atomic_write_text(target, md)
         _progress(f"{name} done in {time.perf_counter() - t0:.1f} s -> {target}")
         if hasattr(mods[name], "summary_lines"):

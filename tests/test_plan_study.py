@@ -1,0 +1,103 @@
+"""The plan study's sampler, judge and local search (planner/benchmarks/plan_study.py):
+sampled plans pass the same acceptance check as the NLP's results, seeded runs repeat,
+and the judge / diagnosis reproduce ``planner.mechanics.simulate``."""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from planner import mechanics
+from planner import optimize as opt
+from planner.benchmarks import plan_study as ps
+from planner.problem import load_problem
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+@pytest.fixture(scope="module")
+def s_sharp():
+    return load_problem(ROOT / "problems" / "s_sharp.toml")
+
+
+@pytest.fixture(scope="module")
+def samples(s_sharp):
+    rng = np.random.default_rng(3)
+    out = [ps.sample_plan(s_sharp, rng) for _ in range(3)]
+    assert all(p is not None for p, _ in out)
+    return [p for p, _ in out]
+
+
+def test_sampled_plans_pass_the_nlp_acceptance_check(s_sharp, samples):
+    n = s_sharp.robot.segment_count
+    tol_tip = opt.TIP_FRACTION * s_sharp.goal.tolerance
+    for p in samples:
+        assert sum(p.partition) == n and max(p.partition) <= 4 and min(p.partition) >= 1
+        assert len(p.cycle_bends) == len(p.partition)
+        sb = p.slot_bends()
+        # one tendon command per cycle: equal bends within a cycle
+        j = 0
+        for k, b in zip(p.partition, p.cycle_bends, strict=True):
+            assert np.all(sb[j:j + k] == b)
+            j += k
+        v = opt.verify_plan(s_sharp, sb)
+        assert v["violations"] == []
+        assert v["min_clearance_m"] >= s_sharp.margin - 2e-5
+        assert v["tip_error_m"] <= tol_tip + 1e-9
+        assert np.max(np.abs(sb)) <= s_sharp.bend_limit + 1e-12
+        assert p.strategy in mechanics.STRATEGIES
+
+
+def test_seeded_sampler_repeats(s_sharp, samples):
+    rng = np.random.default_rng(3)
+    again = [ps.sample_plan(s_sharp, rng)[0] for _ in range(3)]
+    assert [p.key() for p in again] == [p.key() for p in samples]
+    other = ps.sample_plan(s_sharp, np.random.default_rng(4))[0]
+    assert other.key() != samples[0].key()
+
+
+def test_feasible_rejects_what_the_nlp_would_reject(s_sharp):
+    ref = np.asarray(s_sharp.reference_bends(), float)
+    assert ps.feasible(s_sharp, ref)["ok"]
+    straight = np.zeros_like(ref)            # a straight body leaves the S channel
+    v = ps.feasible(s_sharp, straight)
+    assert not v["ok"] and any("clearance" in m for m in v["violations"])
+    # a tip between the NLP's bound (0.8 x 2 mm) and the tolerance (2 mm): verify_plan
+    # alone accepts it, the study's check (the NLP's bound) does not
+    found = False
+    for d in np.radians(np.arange(0.5, 10.0, 0.05)):
+        b = ref.copy()
+        b[-1] += d
+        v = opt.verify_plan(s_sharp, b)
+        if (not v["violations"] and opt.TIP_FRACTION * s_sharp.goal.tolerance + 1e-5
+                < v["tip_error_m"] < s_sharp.goal.tolerance):
+            found = True
+            assert not ps.feasible(s_sharp, b)["ok"]
+            break
+    assert found
+
+
+def test_judge_and_peak_location_reproduce_simulate(s_sharp):
+    th, g, cycles, ref = opt.naive_plan(s_sharp)
+    pred = mechanics.simulate(s_sharp, th, g, cycles, strategy="ES1", record_rects=False)
+    judge = ps.Judge(s_sharp)
+    ev = judge(ps.StudyPlan(tuple([1] * len(ref)), tuple(float(x) for x in ref), "ES1"))
+    assert ev.peak_n == pytest.approx(pred.metrics["peak_wall_force_n"], rel=1e-12)
+    assert ev.mean_n == pytest.approx(pred.metrics["mean_wall_force_n"], rel=1e-12)
+    w = ps.peak_location(s_sharp, ref, cycles)
+    assert w["peak_n"] == pytest.approx(pred.metrics["peak_wall_force_n"], rel=1e-12)
+    assert 0 <= w["state"] < w["states"] == pred.diagnostics["states"]
+    assert w["contact"].startswith(("ring", "wall"))
+
+
+def test_local_search_keeps_feasible_and_never_worsens(s_sharp, samples):
+    judge = ps.Judge(s_sharp)
+    start = judge(samples[0])
+    best, trace = ps.local_search(judge, samples[0], steps_deg=(1.0,), max_sims=6)
+    assert judge.simulations <= 1 + 6
+    assert best.check["ok"] and math.isfinite(best.peak_n)
+    assert best.peak_n <= start.peak_n
+    assert [pk for _, pk in trace] == sorted((pk for _, pk in trace), reverse=True)

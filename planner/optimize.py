@@ -83,6 +83,13 @@ Formulation
   (``planner.mechanics.simulate``): exact enumeration of 4 orders, cheaper and
   simpler than a mixed-integer solve (the notes measured bonmin's B-BB slower than
   enumerating the 4 NLPs, its other algorithms infeasible on this nonconvex class).
+  **Sampled competitors** (2D): :data:`EXPLORE_SAMPLES` seeded random feasible plans
+  (:func:`explore_candidates`, :mod:`planner.sampling`) compete in the same choice:
+  the simulated peak is rugged and its low basins lie beyond the trust region's
+  reach (``jsnake bench plan-study``, bench/plan_study.md: on S-Sharp 17 % of random
+  feasible plans beat 0.5 x the naive peak; the refined NLP plan reached 0.65 x).
+  They do not depend on the NLP, so :func:`prefetch_reference` queues their
+  simulations beside it.
 * A failed solve raises :class:`~planner.errors.SolveFailedError` carrying the
   solver status, the violated constraints and the last iterate; there is no
   silent fallback.
@@ -2493,12 +2500,17 @@ def prefetch_reference(problem, mode: str = "fjm", strategy: str = "ES1") -> Non
     if rc is not None:
         th, g, cyc = _candidate_job(problem, rc[0], rc[1], mode, strategy)
         prefetch(problem, th, g, cyc, mode=mode, strategy=strategy, record_rects=False)
+    # the sampled competitors do not depend on the NLP either (explore_candidates)
+    for part, nb, _src in explore_candidates(problem, np.zeros(problem.robot.segment_count)):
+        th, g, cyc = _candidate_job(problem, part, nb, mode, strategy)
+        prefetch(problem, th, g, cyc, mode=mode, strategy=strategy, record_rects=False)
 
 
 def choose_by_simulation(problem, result: OptimizeResult, strategies=None, *,
                          weights: Weights | None = None, progress=None,
                          shortlist: int = 2, include_reference: bool = True,
-                         companion: bool = False) -> OptimizeResult:
+                         companion: bool = False,
+                         explore: int | None = None) -> OptimizeResult:
 
     """Make the discrete choices with the full mechanics simulation.
 
@@ -2543,6 +2555,8 @@ def choose_by_simulation(problem, result: OptimizeResult, strategies=None, *,
         rc = reference_candidate(problem, like=cands[0][1])
         if rc is not None:
             cands.append((rc[0], rc[1], "reference"))
+    # seeded random feasible plans compete too (source "sampled"; explore_candidates)
+    cands += explore_candidates(problem, cands[0][1], explore)
     short = []
     best = None
     s0 = strategies[0]
@@ -2642,6 +2656,43 @@ def choose_by_simulation(problem, result: OptimizeResult, strategies=None, *,
 
 #: Backwards-compatible name.
 choose_strategy = choose_by_simulation
+
+#: seeded random feasible plans that compete in :func:`choose_by_simulation` (2D): the
+#: simulated peak is rugged and its low basins lie beyond the NLP's trust-region reach
+#: (``jsnake bench plan-study``, bench/plan_study.md: on S-Sharp 17 % of random feasible
+#: plans beat 0.5 x the naive peak, the refined NLP plan reached 0.65 x); 16 draws find
+#: one with probability ~95 % at that rate (measured with planner.sampling: seeds 0-5
+#: each drew 1-3 such plans of 16).  Cost: the draws (0.1-0.6 s CPU on the paper
+#: channels) and one simulation each (in the SimPool's workers when one is active).
+EXPLORE_SAMPLES = 16
+EXPLORE_SEED = 0
+
+
+def explore_candidates(problem, like, count: int | None = None, *, seed: int = EXPLORE_SEED,
+                       max_len: int = 4) -> list:
+    """``count`` (default :data:`EXPLORE_SAMPLES`) seeded random feasible plans of a 2D
+    problem as :func:`choose_by_simulation` candidates ``(partition, signed bends (n,)
+    rad, "sampled")`` (:func:`planner.sampling.sample_feasible_plans`: one bend per cycle
+    of at most ``max_len`` slots, each plan passes :func:`verify_plan` and the NLP's tip
+    bound).  ``like``: the NLP candidate's bends (their length n is the path's); 3D
+    problems (vector bends) and ``count`` 0 give []."""
+    count = EXPLORE_SAMPLES if count is None else int(count)
+    like = np.asarray(like)
+    if problem.dim != 2 or like.ndim != 1 or count <= 0:
+        return []
+    key = (id(problem), like.shape[0], count, int(seed), int(max_len))
+    hit = _EXPLORE_MEMO.get(key)
+    if hit is None or hit[0] is not problem:   # memo: prefetch_reference draws them first
+        from .sampling import sample_feasible_plans
+        plans = sample_feasible_plans(problem, count, seed=seed, max_len=max_len,
+                                      n=like.shape[0])
+        if len(_EXPLORE_MEMO) >= 16:
+            _EXPLORE_MEMO.pop(next(iter(_EXPLORE_MEMO)))
+        hit = _EXPLORE_MEMO[key] = (problem, plans)
+    return [(p, b.copy(), "sampled") for p, b in hit[1]]
+
+
+_EXPLORE_MEMO: dict = {}
 
 
 def search_path_result(problem, search_result, *, mode: str = "fjm", strategy: str = "ES1",

@@ -295,7 +295,7 @@ def test_optimised_peak_force_not_above_the_naive_plan(name):
     res = O.choose_by_simulation(prob, optimised(name))
     assert res.predicted is not None and naive is not None
     independent_check(prob, res)
-    assert res.solver["chosen_source"] in ("nlp", "reference")
+    assert res.solver["chosen_source"] in ("nlp", "reference", "sampled")
     assert (res.predicted.metrics["peak_wall_force_n"]
             <= naive.metrics["peak_wall_force_n"] + 1e-9)
 
@@ -395,7 +395,8 @@ def test_choose_by_simulation_never_picks_a_candidate_that_fails_the_check():
     bad = np.clip(res.signed_bends + 4 * DEG, -prob.bend_limit, prob.bend_limit)
     assert O.verify_plan(prob, bad)["violations"]
     res2 = dataclasses.replace(res, alternatives=[((1,) * len(bad), bad)])
-    out = O.choose_by_simulation(prob, res2, strategies=["ES1"], include_reference=False)
+    out = O.choose_by_simulation(prob, res2, strategies=["ES1"], include_reference=False,
+                                 explore=0)
     rej = [c for c in out.solver["shortlist"] if "rejected" in c]
     assert len(rej) == 1 and rej[0]["partition"] == [1] * len(bad)
     assert out.partition == res.partition

@@ -101,3 +101,55 @@ def test_local_search_keeps_feasible_and_never_worsens(s_sharp, samples):
     assert best.check["ok"] and math.isfinite(best.peak_n)
     assert best.peak_n <= start.peak_n
     assert [pk for _, pk in trace] == sorted((pk for _, pk in trace), reverse=True)
+
+
+# --------------------------------------------------------------------------- the optimiser hook
+def test_fast_sampler_plans_pass_verify_plan_and_repeat(s_sharp):
+    """planner.sampling (the draws choose_by_simulation weighs): every plan passes
+    verify_plan and the NLP's tip bound with one bend per cycle; a seed repeats."""
+    from planner import sampling
+    plans = sampling.sample_feasible_plans(s_sharp, 3, seed=1)
+    assert len(plans) == 3
+    for part, b in plans:
+        assert sum(part) == len(b) == 12 and max(part) <= 4
+        v = ps.feasible(s_sharp, b)
+        assert v["ok"], v["violations"]
+        starts = np.cumsum((0,) + tuple(part))
+        for j, k in zip(starts[:-1], part, strict=True):
+            assert np.ptp(b[j:j + k]) == 0.0
+    again = sampling.sample_feasible_plans(s_sharp, 3, seed=1)
+    assert all(p == q and np.array_equal(a, c) for (p, a), (q, c) in zip(plans, again,
+                                                                          strict=True))
+    assert sampling.sample_feasible_plans(s_sharp, 0) == []
+
+
+def _naive_result(prob):
+    """The naive plan dressed as an optimiser result (the NLP candidate)."""
+    from planner import kinematics as kin
+    th, g, cycles, ref = opt.naive_plan(prob)
+    chk = opt.verify_plan(prob, ref)
+    return opt.OptimizeResult(
+        status="optimal", bends=th, directions=g, signed_bends=ref.copy(),
+        bend_vectors=kin.to_bend_vector(th, g), points=chk["points"], cycles=cycles,
+        partition=tuple([1] * len(ref)), strategy="ES1", mode="fjm", predicted=None,
+        objective={}, solver={}, diagnostics={})
+
+
+def test_choose_by_simulation_weighs_sampled_plans(s_sharp):
+    """explore=0: only the NLP candidate and the naive plan compete; explore=4: four
+    seeded sampled plans compete too, each simulated, and the winner has the lowest
+    score of all and passes the independent check."""
+    res = _naive_result(s_sharp)
+    base = opt.choose_by_simulation(s_sharp, res, strategies=["ES1"], explore=0)
+    assert {c["source"] for c in base.solver["shortlist"]} == {"nlp", "reference"}
+    out = opt.choose_by_simulation(s_sharp, res, strategies=["ES1"], explore=4)
+    short = out.solver["shortlist"]
+    sampled = [c for c in short if c["source"] == "sampled"]
+    assert len(sampled) == 4 and all("rejected" not in c for c in sampled)
+    best = min(short, key=lambda c: c["score"])
+    assert out.solver["chosen_source"] == best["source"]
+    assert list(out.partition) == best["partition"]
+    assert out.predicted.metrics["peak_wall_force_n"] * 1e3 == pytest.approx(
+        best["peak_mN"], rel=1e-12)
+    assert best["score"] <= min(c["score"] for c in base.solver["shortlist"])
+    assert not opt.verify_plan(s_sharp, out.signed_bends)["violations"]

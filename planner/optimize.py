@@ -2558,7 +2558,8 @@ def choose_by_simulation(problem, result: OptimizeResult, strategies=None, *,
     # seeded random feasible plans compete too (source "sampled"; explore_candidates)
     cands += explore_candidates(problem, cands[0][1], explore)
     short = []
-    best = None
+    best = best_ns = best_row = None
+    chosen_fi = 0
     s0 = strategies[0]
     checks = [verify_plan(problem, nb) for _p, nb, _s in cands]
     if problem.dim == 2:
@@ -2594,14 +2595,25 @@ def choose_by_simulation(problem, result: OptimizeResult, strategies=None, *,
         if best is None or sc < best[0] - 1e-9:
             best = (sc, part, nb, th, g, s0, cycles)
             chosen_source = source
+            best_row = short[-1]
+        if source != "sampled" and (best_ns is None or sc < best_ns[0][0] - 1e-9):
+            best_ns = ((sc, part, nb, th, g, s0, cycles), source, short[-1])
     if best is None:          # every competitor failed the check (optimize() checked its own)
         return result
-    table = []
+    # the FJM order can reorder the ES1 ranking: when a sampled plan (explore_candidates)
+    # wins it, the best NLP / reference candidate gets ES1..ES4 too, so the sampled
+    # competitors never make the choice worse than it is without them (measured: s_gentle
+    # without this 148.9 -> 184.2 mN; its NLP plan is best with ES2)
+    finalists = [(best, chosen_source, best_row)]
+    if chosen_source == "sampled" and best_ns is not None:
+        finalists.append(best_ns)
+    tables = {}
     _, part, nb, th, g, _s, _c = best
-    for s_ in strategies[1:] if fjm else []:
-        prefetch(problem, th, g, cycles_from_bends(nb, part, problem.dim,
-                                                   strategy_order(s_, nf)),
-                 mode="fjm", strategy=s_, record_rects=False)
+    for fin, _src, _row in finalists:
+        for s_ in strategies[1:] if fjm else []:
+            prefetch(problem, fin[3], fin[4], cycles_from_bends(fin[2], fin[1], problem.dim,
+                                                                strategy_order(s_, nf)),
+                     mode="fjm", strategy=s_, record_rects=False)
     if companion:
         if fjm:
             prefetch(problem, th, g, _c, mode="tdcr")
@@ -2609,11 +2621,11 @@ def choose_by_simulation(problem, result: OptimizeResult, strategies=None, *,
             prefetch(problem, th, g, cycles_from_bends(nb, part, problem.dim,
                                                        strategy_order("ES1", nf)),
                      mode="fjm", strategy="ES1")
-    if fjm:
+    for fi, (fin, src, row) in enumerate(finalists if fjm else []):
+        _, part, nb, th, g, _s, _c = fin
+        table = tables[fi] = []
         for s_ in strategies:
             if s_ == s0:
-                row = next(r for r in short if r["partition"] == list(part)
-                           and r["source"] == chosen_source and "rejected" not in r)
                 table.append({"strategy": s0, "peak_mN": row["peak_mN"],
                               "mean_mN": row["mean_mN"], "time_s": row["time_s"]})
                 continue
@@ -2626,14 +2638,21 @@ def choose_by_simulation(problem, result: OptimizeResult, strategies=None, *,
             table.append({"strategy": s_, "peak_mN": peak, "mean_mN": mean,
                           "time_s": time.perf_counter() - t0})
             if progress:
-                progress(f"strategy {s_}: predicted peak {peak:.1f} mN, mean {mean:.1f} mN")
+                progress(f"strategy {s_}: predicted peak {peak:.1f} mN, mean {mean:.1f} mN"
+                         + (f" ({src} {list(part)})" if fi else ""))
             if sc < best[0] - 1e-9:
                 best = (sc, part, nb, th, g, s_, cycles)
+                chosen_source, chosen_fi = src, fi
+        if fi and progress:
+            progress(f"FJM orders of the best {src} candidate too (a sampled plan won ES1)")
     _, part, nb, th, g, s_, cycles = best
+    table = tables.get(chosen_fi, [])
     pred = predict(problem, th, g, cycles, mode=result.mode,
                    strategy=s_ if fjm else "ES1")
     solver = dict(result.solver)
     solver["strategies"] = table
+    if len(tables) > 1:
+        solver["strategies_runner_up"] = tables[1 - chosen_fi]
     solver["shortlist"] = short
     solver["chosen_source"] = chosen_source
     obj = dict(result.objective)

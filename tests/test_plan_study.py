@@ -153,3 +153,49 @@ def test_choose_by_simulation_weighs_sampled_plans(s_sharp):
         best["peak_mN"], rel=1e-12)
     assert best["score"] <= min(c["score"] for c in base.solver["shortlist"])
     assert not opt.verify_plan(s_sharp, out.signed_bends)["violations"]
+
+
+def _score(prob, out):
+    w = opt.Weights()
+    m = out.predicted.metrics
+    dur = opt.estimate_duration(prob.robot, out.partition, mode=out.mode)
+    return w.peak * 1e3 * m["peak_wall_force_n"] + w.mean * 1e3 * m["mean_wall_force_n"] \
+        + w.time * dur
+
+
+def test_sampled_competitors_never_make_the_choice_worse(s_sharp):
+    """With the FJM orders enumerated, the choice with sampled competitors scores no
+    worse than without them (the best non-sampled candidate's ES1..ES4 are enumerated
+    too when a sampled plan wins the ES1 round)."""
+    res = _naive_result(s_sharp)
+    base = opt.choose_by_simulation(s_sharp, res, explore=0)
+    out = opt.choose_by_simulation(s_sharp, res, explore=3)
+    assert _score(s_sharp, out) <= _score(s_sharp, base) + 1e-9
+    assert not opt.verify_plan(s_sharp, out.signed_bends)["violations"]
+    if out.solver["chosen_source"] == "sampled":
+        assert len(out.solver["strategies"]) == 4
+
+
+def test_regression_s_gentle_sampled_es1_winner_hid_the_nlp_es2_plan_148_vs_184_mN():
+    """Bug (first version of the sampled competitors): on s_gentle a sampled plan won
+    the ES1 round (its peak 184.2 mN) and only its FJM orders were enumerated, so the
+    NLP plan, best with ES2 (148.9 mN), was lost.  Now the best non-sampled candidate's
+    orders are enumerated too and the lower score wins."""
+    prob = load_problem(ROOT / "problems" / "s_gentle.toml")
+    res = opt.optimize(prob, simulate=False)
+    out = opt.choose_by_simulation(prob, res)
+    scored = [c for c in out.solver["shortlist"] if "score" in c]
+    es1_winner = min(scored, key=lambda c: c["score"])
+    assert es1_winner["source"] == "sampled"          # the situation of the bug
+    runner = out.solver["strategies_runner_up"]
+    assert len(runner) == len(out.solver["strategies"]) == 4
+    w = opt.Weights()
+    final = _score(prob, out)
+    for table, part in ((out.solver["strategies"], out.partition),
+                        (runner, es1_winner["partition"])):
+        dur = opt.estimate_duration(prob.robot, part)
+        for row in table:
+            assert final <= w.peak * row["peak_mN"] + w.mean * row["mean_mN"] \
+                + w.time * dur + 1e-9
+    assert out.solver["chosen_source"] == "nlp"
+    assert out.predicted.metrics["peak_wall_force_n"] * 1e3 < min(r["peak_mN"] for r in runner)

@@ -441,19 +441,30 @@ def run(args, progress) -> str:
     naive_plan = StudyPlan(tuple([1] * len(ref)), tuple(float(x) for x in ref), "ES1")
     naive = judge(naive_plan)
     progress(f"plan-study: naive peak {naive.peak_n * 1e3:.1f} mN")
-    with tempfile.TemporaryDirectory() as td:
-        out = Path(td) / "plan.json"
-        t0 = time.perf_counter()
-        cp = subprocess.run([sys.executable, "-m", "planner.cli", "plan", str(ppath), "-o",
-                             str(out)], capture_output=True, text=True, cwd=ROOT)
-        plan_wall = time.perf_counter() - t0
-        chosen = None
-        if cp.returncode == 0 and out.exists():
-            chosen_plan, chosen_sb, chosen_cycles = plan_from_file(out)
-            chosen = judge(StudyPlan(chosen_plan.partition, chosen_plan.cycle_bends,
-                                     chosen_plan.strategy))
-    progress("plan-study: optimised plan "
-             + (f"{chosen.peak_n * 1e3:.1f} mN" if chosen else f"FAILED (exit {cp.returncode})"))
+    def run_plan(explore: int):
+        """``jsnake plan`` in a fresh process with optimize.EXPLORE_SAMPLES = explore:
+        (Evaluation | None, signed bends, cycles, wall s)."""
+        code = ("import sys, planner.optimize as O; O.EXPLORE_SAMPLES = int(sys.argv[1]); "
+                "from planner.cli import main; sys.argv = ['jsnake'] + sys.argv[2:]; "
+                "sys.exit(main())")
+        with tempfile.TemporaryDirectory() as td:
+            out = Path(td) / "plan.json"
+            t0 = time.perf_counter()
+            cp = subprocess.run([sys.executable, "-c", code, str(explore), "plan", str(ppath),
+                                 "-o", str(out)], capture_output=True, text=True, cwd=ROOT)
+            wall_s = time.perf_counter() - t0
+            if cp.returncode != 0 or not out.exists():
+                progress(f"plan-study: jsnake plan FAILED (exit {cp.returncode})")
+                return None, None, None, wall_s
+            sp, sb, cyc = plan_from_file(out)
+        return judge(sp), sb, cyc, wall_s
+
+    nlp_only, nlp_sb, nlp_cycles, _ = run_plan(0)
+    chosen, chosen_sb, chosen_cycles, plan_wall = run_plan(opt.EXPLORE_SAMPLES)
+    for lab, e in (("NLP only (EXPLORE_SAMPLES = 0)", nlp_only),
+                   (f"with {opt.EXPLORE_SAMPLES} sampled competitors", chosen)):
+        if e is not None:
+            progress(f"plan-study: optimised plan, {lab}: {e.peak_n * 1e3:.1f} mN")
 
     # 2. seeded random sampling
     rng = np.random.default_rng(seed)
@@ -473,8 +484,8 @@ def run(args, progress) -> str:
     # 3. local search from the best samples, the optimised and the naive plan
     ranked = sorted(samples, key=lambda e: e.peak_n)
     starts = [(f"sample #{samples.index(e) + 1}", e.plan) for e in ranked[:n_starts]]
-    if chosen is not None:
-        starts.append(("optimised plan", chosen.plan))
+    if nlp_only is not None:
+        starts.append(("optimised plan, NLP only", nlp_only.plan))
     starts.append(("naive plan", naive_plan))
     searched = []
     for label, sp in starts:
@@ -505,14 +516,16 @@ def run(args, progress) -> str:
 
     # where the peaks are
     where_naive = peak_location(problem, ref, naive_cycles)
-    where_chosen = (peak_location(problem, chosen_sb, chosen_cycles, strategy=chosen.plan.strategy)
-                    if chosen else None)
+    where_nlp = (peak_location(problem, nlp_sb, nlp_cycles, strategy=nlp_only.plan.strategy)
+                 if nlp_only else None)
+    where_chosen = (peak_location(problem, chosen_sb, chosen_cycles,
+                                  strategy=chosen.plan.strategy) if chosen else None)
     where_best = peak_location(problem, overall.plan.slot_bends(),
                                plan_cycles(problem, overall.plan),
                                strategy=overall.plan.strategy)
     wall = time.perf_counter() - T0
     cpu = time.process_time() - C0
-    _LAST.update(naive=naive, chosen=chosen, best=overall, peaks=fin)
+    _LAST.update(naive=naive, chosen=chosen, nlp_only=nlp_only, best=overall, peaks=fin)
 
     # ------------------------------------------------------------------ markdown
     nv = naive.peak_n * 1e3
@@ -531,7 +544,11 @@ def run(args, progress) -> str:
          "tip within the goal tolerance) and the tip is within the NLP's own bound "
          f"({opt.TIP_FRACTION:g} x tolerance); one bend per cycle; cycles of at most 4 "
          "slots; FJM strategy ES1..ES4.  Judge: `planner.mechanics.simulate` (FJM mode), "
-         "the full simulation `jsnake plan` uses for its discrete choices.", "",
+         "the full simulation `jsnake plan` uses for its discrete choices.  The finding "
+         "(the optimiser's NLP candidates miss a basin that random feasible plans reach) "
+         "led to the sampled competitors of `planner.optimize.choose_by_simulation` "
+         "(`explore_candidates`, `planner/sampling.py`); both optimiser rows are listed.",
+         "",
          "## Result", "",
          "| plan | peak mN | / naive | mean mN | partition | cycle bends (deg, + = left) "
          "| strategy |",
@@ -542,8 +559,11 @@ def run(args, progress) -> str:
                  f"{e.mean_n * 1e3:.1f} | {list(e.plan.partition)} | "
                  f"{_deg(e.plan.cycle_bends)} | {e.plan.strategy} |")
     row("naive (reference bends, 1 segment/cycle, ES1)", naive)
+    if nlp_only:
+        row("optimised, NLP candidates only (`EXPLORE_SAMPLES = 0`)", nlp_only)
     if chosen:
-        row("optimised (`jsnake plan`)", chosen)
+        row(f"optimised (`jsnake plan`, with {opt.EXPLORE_SAMPLES} sampled competitors)",
+            chosen)
     row("best random sample", ranked[0])
     row("best found (samples + local search)", overall)
     L += ["", f"Target 0.5 x naive = {0.5 * nv:.1f} mN.", ""]
@@ -552,8 +572,10 @@ def run(args, progress) -> str:
           "The state and contact carrying the largest single contact force over the "
           "execution (`peak_location`: segment = deployed body segment, proximal first).", "",
           f"* naive: {_fmt_where(where_naive)}"]
+    if where_nlp:
+        L.append(f"* optimised, NLP only: {_fmt_where(where_nlp)}")
     if where_chosen:
-        L.append(f"* optimised: {_fmt_where(where_chosen)}")
+        L.append(f"* optimised with sampled competitors: {_fmt_where(where_chosen)}")
     L += [f"* best found: {_fmt_where(where_best)}", ""]
 
     qs = np.percentile(fin, [0, 10, 25, 50, 75, 90, 100]) if fin.size else [math.nan] * 7
@@ -565,7 +587,8 @@ def run(args, progress) -> str:
           "| " + " | ".join(f"{q:.1f}" for q in qs) + " |", "",
           "| peak below | plans | share |", "|---|---|---|"]
     for thr, lab in ((0.5 * nv, "0.5 x naive (target)"),
-                     ((chosen.peak_n * 1e3) if chosen else math.nan, "the optimised plan"),
+                     ((nlp_only.peak_n * 1e3) if nlp_only else math.nan,
+                      "the NLP-only optimised plan"),
                      (nv, "the naive plan")):
         k = int(np.sum(fin < thr)) if math.isfinite(thr) else 0
         L.append(f"| {lab} ({thr:.1f} mN) | {k} | {100 * k / max(len(fin), 1):.0f} % |")
@@ -624,7 +647,9 @@ def summary_lines() -> list[str]:
         return []
     nv = _LAST["naive"].peak_n * 1e3
     b = _LAST["best"].peak_n * 1e3
-    ch = _LAST["chosen"]
-    return [f"S-Sharp peak: naive {nv:.1f} mN, optimised "
-            + (f"{ch.peak_n * 1e3:.1f} mN ({ch.peak_n * 1e3 / nv:.2f})" if ch else "n/a")
-            + f", best feasible plan found {b:.1f} mN ({b / nv:.2f})"]
+
+    def f(e):
+        return f"{e.peak_n * 1e3:.1f} mN ({e.peak_n * 1e3 / nv:.2f})" if e else "n/a"
+    return [f"S-Sharp peak: naive {nv:.1f} mN, optimised NLP only {f(_LAST['nlp_only'])}, "
+            f"with sampled competitors {f(_LAST['chosen'])}, best feasible plan found "
+            f"{b:.1f} mN ({b / nv:.2f})"]

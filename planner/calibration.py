@@ -93,22 +93,27 @@ def load_scenarios(problems_dir=None) -> list[Scenario]:
     return out
 
 
-def model_tables(params, scenario: Scenario) -> dict:
-    """{column: forces table (N)} of the model on one scenario (Tendon, ES1..ES4)."""
+def model_tables(params, scenario: Scenario, columns=COLUMNS) -> dict:
+    """{column: forces table (N)} of the model on one scenario for ``columns`` (default
+    Tendon, ES1..ES4); ``PEAK_KEY``: {column: peak wall force (N)}; ``UNCONV_KEY``: the
+    number of unconverged states over the columns' simulations."""
     from .mechanics import simulate
-    out = {}
-    for col in COLUMNS:
+    out = {PEAK_KEY: {}, UNCONV_KEY: 0}
+    for col in columns:
         mode = "tdcr" if col == "Tendon" else "fjm"
         pred = simulate(scenario.problem, scenario.bends, scenario.directions, mode=mode,
                         strategy=None if mode == "tdcr" else col, params=params,
                         record_rects=False)
         out[col] = pred.forces
-        out.setdefault(PEAK_KEY, {})[col] = pred.metrics["peak_wall_force_n"]
+        out[PEAK_KEY][col] = pred.metrics["peak_wall_force_n"]
+        out[UNCONV_KEY] += int(pred.diagnostics.get("unconverged_states", 0))
     return out
 
 
 #: Key of the per-column peak wall force (N) in :func:`model_tables`' result.
 PEAK_KEY = "_peak_wall_force_n"
+#: Key of the unconverged-state count in :func:`model_tables`' result.
+UNCONV_KEY = "_unconverged_states"
 
 
 def trend_cost(tables: dict) -> float:
@@ -586,7 +591,6 @@ def sensitivity_study(params, scenarios, unknowns=UNKNOWNS, progress=None) -> li
     the ring positions do not change the shape), ``ring_s_mm`` {scenario: {ring: mm}} and
     ``unconverged`` (states that did not converge, summed).  The first record (key
     ``"shipped"``) is the model as shipped."""
-    from .mechanics import simulate
     out = []
     shipped = Unknown("shipped", "shipped parameters and problem files", (1.0,), "param",
                       param="k_body", scale=params.k_body)
@@ -595,16 +599,10 @@ def sensitivity_study(params, scenarios, unknowns=UNKNOWNS, progress=None) -> li
             p, scs = _variant_inputs(unk, value, params, scenarios)
             rows, peaks, unconv = [], {}, 0
             for sc in scs:
-                tab = {}
-                for col in COLUMNS:
-                    mode = "tdcr" if col == "Tendon" else "fjm"
-                    pred = simulate(sc.problem, sc.bends, sc.directions, mode=mode,
-                                    strategy=None if mode == "tdcr" else col, params=p,
-                                    record_rects=False)
-                    tab[col] = pred.forces
-                    peaks.setdefault(sc.name, {})[col] = float(
-                        units.n_to_mn(pred.metrics["peak_wall_force_n"]))
-                    unconv += int(pred.diagnostics.get("unconverged_states", 0))
+                tab = model_tables(p, sc)
+                peaks[sc.name] = {col: float(units.n_to_mn(v))
+                                  for col, v in tab[PEAK_KEY].items()}
+                unconv += tab[UNCONV_KEY]
                 rows += compare(sc, tab)
             lam = lambda_values(p, scenarios[0].problems_dir) if unk.kind == "param" else {}
             rec = {"key": unk.key, "value": value, "rows": rows, "counts": _count(rows),
@@ -798,7 +796,6 @@ def tendon_grid_study(params, scenarios, grid=None, progress=None) -> list[dict]
     Returns one dict per combination: ``bottom_ring`` (mm), ``clearance`` (mm),
     ``lock_fraction``, ``rows`` (the :func:`compare` rows of the Tendon column only) and
     ``counts`` (:func:`_count` of those rows)."""
-    from .mechanics import simulate
     grid = grid or TENDON_GRID
     out = []
     for sb in grid["bottom_ring"]:
@@ -809,9 +806,8 @@ def tendon_grid_study(params, scenarios, grid=None, progress=None) -> list[dict]
                                        jammed_lock_fraction=lock)
                 rows = []
                 for sc in scs:
-                    pred = simulate(sc.problem, sc.bends, sc.directions, mode="tdcr",
-                                    strategy=None, params=p, record_rects=False)
-                    tab = {c: pred.forces for c in COLUMNS}
+                    t = model_tables(p, sc, columns=("Tendon",))["Tendon"]
+                    tab = {c: t for c in COLUMNS}
                     rows += [r for r in compare(sc, tab) if r["column"] == "Tendon"]
                 out.append({"bottom_ring": sb, "clearance": cl, "lock_fraction": lock,
                             "rows": rows, "counts": _count(rows)})

@@ -111,3 +111,28 @@ def test_c_gentle_tendon_only_fine_steps_have_no_16_newton_spike():
     assert pr.status == "ok"
     assert peaks.max() < 1.0                          # N; the neighbours are ~0.2-0.3 N
     assert pr.diagnostics["assignment_unsettled"] == 0
+
+
+def test_an_unsettled_state_is_recorded_at_an_equilibrium_of_its_own_assignment(monkeypatch):
+    # The branch behind the 16 N fix: with a single solve / re-assign round, states whose
+    # assignment moves are solved once more with the last assignment before they are
+    # recorded, and counted; each record must then be an equilibrium (residual < 1e-6)
+    # of the parameters it was recorded with, i.e. no record at a never-solved assignment.
+    import planner.mechanics.ftl as ftl
+    monkeypatch.setattr(ftl, "_ASSIGN_ROUNDS", 1)
+    checked = []
+    orig = ftl.FtlSimulator._record
+
+    def record(self, kind, duration, P, z, mj, res):
+        if mj:
+            r, _jac = self.model._numeric().resjac_vm(z, P)   # residual at (z, P) itself
+            checked.append(float(np.max(np.abs(np.asarray(r)))))
+        return orig(self, kind, duration, P, z, mj, res)
+
+    monkeypatch.setattr(ftl.FtlSimulator, "_record", record)
+    sc = _scenario("S-Sharp")
+    pr = simulate(sc.problem, sc.bends, sc.directions, mode="fjm", strategy="ES1",
+                  record_rects=False)
+    assert pr.diagnostics["assignment_unsettled"] > 0
+    assert pr.status == "ok"
+    assert max(checked) < 1e-6

@@ -26,7 +26,10 @@ from .chain import SAMPLE_T, ChainModel, smooth_pos
 _GENTLE = math.radians(10.0)
 _SERVO_TOL = 1e-11   # rad, head angle tolerance of the steering servo
 _SERVO_CAP_TOL = 1e-7  # relative tension tolerance when the servo stops at the cap (0.3 uN at 3 N)
-# m: a ring centre this far beyond a free segment end is felt by it (joint gap 0.79 mm at 15 deg)
+# m: a ring no segment spans is felt by the nearest free segment end within this distance
+# of its centre (the ring is 3 mm thick, so that end lies inside the ring's material): the
+# gap between two rolling caps (0.79 mm at 15 deg), the tip, and the neighbour of a
+# segment that spans two rings and takes the later one
 RING_GAP_REACH = 1e-3
 _ASSIGN_ROUNDS = 4     # solve / re-assign rounds per state (then one more solve if still moving)
 _MODEL_CACHE: dict = {}
@@ -530,11 +533,12 @@ class FtlSimulator:
                 rw[seg] = 1.0
                 rk[seg] = k
         if nr and mj:
-            # a ring in the gap between two rolling caps (no segment spans it; the joint
-            # gap 2 r (1 - cos(q/2)) is 0.35 mm at 10 deg, 0.79 mm at 15 deg): the nearer
-            # free segment end takes it, else no segment would feel it and the body passes
-            # through (before: the assignment flipped between "segment 6 takes the middle
-            # ring" and "no segment does" on S-Sharp until the re-assignments ran out)
+            # a ring that no segment took, e.g. in the gap between two rolling caps (the
+            # joint gap 2 r (1 - cos(q/2)) is 0.35 mm at 10 deg, 0.79 mm at 15 deg) or
+            # just ahead of the tip: the nearest free segment end within RING_GAP_REACH
+            # takes it, else no segment would feel it and the body passes through
+            # (before: the assignment flipped between "segment 6 takes the middle ring"
+            # and "no segment does" on S-Sharp until the re-assignments ran out)
             for q in range(nr):
                 if (rk[:mj] == q).any():
                     continue
@@ -606,7 +610,7 @@ class FtlSimulator:
             P = P2
             idx_prev = idx
         else:
-            # the assignment did not settle in three re-assignments: solve once more with
+            # the assignment did not settle in _ASSIGN_ROUNDS rounds: solve once more with
             # the last one, so the state is an equilibrium of the parameters it is recorded
             # with (before, it was recorded at the previous solve's angles under a newer,
             # never-solved assignment: a 16 N spike on C-Gentle tendon-only at 24 sub-steps)

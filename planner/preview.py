@@ -818,7 +818,10 @@ def _info_lines(plan: Mapping, problem, predictions: Mapping[str, Mapping],
         vals = [v for cp in (p.get("forces_mN") or {}).values() for v in (cp or {}).values()
                 if v is not None]
         met = p.get("metrics") or {}
-        bits = [f"peak {max(vals):.0f} mN" if vals else "no forces"]
+        bits = [f"checkpoint peak {max(vals):.0f} mN" if vals else "no checkpoint forces"]
+        if met.get("peak_wall_force_n") is not None:   # the optimiser's objective
+            bits.append(f"wall peak {float(units.n_to_mn(float(met['peak_wall_force_n']))):.0f}"
+                        " mN")
         if "lambda_ftl" in met and met["lambda_ftl"] is not None:
             bits.append(f"λ_FTL {float(met['lambda_ftl']):.2f}")
         if met.get("shape_deviation_pct") is not None:

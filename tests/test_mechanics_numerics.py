@@ -368,3 +368,32 @@ def test_fjm_terms_vectorised_equals_the_loop(play):
             np.testing.assert_array_equal(b, a)
         tips += int(np.count_nonzero(loop[2]))
     assert (tips > 0) == (play > 0)
+
+
+@pytest.mark.parametrize("direction", [1.0, -1.0])
+def test_friction_loads_vectorised_equals_the_loop(direction):
+    """FtlSimulator._friction_loads_vec (fast path) gives _friction_loads_loop's dead loads
+    exactly, for random depths, riding FJMs, joint angles (bends beyond and below the
+    10 deg of the friction's offset term) and slider sets."""
+    from planner.mechanics import cycles_from_path
+    from planner.mechanics.ftl import FtlSimulator
+    rng = np.random.default_rng(1)
+    sb = rng.uniform(-0.2, 0.2, 12)
+    env = reference_env(SPEC, sb)
+    nonzero = 0
+    for _ in range(100):
+        sim = FtlSimulator(SPEC, env, sb, cycles_from_path(sb), "fjm", load_params())
+        sim.ell = float(rng.choice([rng.uniform(0, 12), float(rng.integers(0, 13))]))
+        sim.z_by_body = {b: float(rng.uniform(-0.4, 0.4)) for b in range(12)
+                         if rng.random() < 0.9}
+        for f in sim.fjms:
+            f.depth = float(rng.uniform(0, 12))
+            if rng.random() < 0.3:
+                sim.riding.add(f.index)
+        sliders = [int(i) for i in rng.permutation(4)[: int(rng.integers(0, 5))] + 1]
+        loop = sim._friction_loads_loop(sliders, direction)
+        vec = sim._friction_loads_vec(sliders, direction)
+        for a, b in zip(loop, vec, strict=True):
+            np.testing.assert_array_equal(b, a)
+        nonzero += int(np.count_nonzero(loop[0]))
+    assert nonzero > 0

@@ -215,15 +215,47 @@ class FtlSimulator:
         and sums in the same order; speed, issue 4)."""
         if self.reference:
             return self._fjm_terms_loop(u)
-        # the same FJM state as the last call (the servo's re-solves, slack after jam,
-        # steer after advance): the same arrays (copies)
-        key = (self.ell, np.asarray(u, float).tobytes(), tuple(
-            (f.jammed, f.depth, f.index in self.riding, np.asarray(f.rest, float).tobytes())
-            for f in self.fjms))
+        return self._fjm_terms_vec(np.asarray(u, float))
+
+    def _joint_stiffness(self, mj, u):
+        """Per-joint stiffness parameters of the chain for the deployed joints u (mj,)
+        slots: ``(K, Q, Kt, Qt, dbt)``, each (N,) (N m/rad, rad, N m/rad, rad, rad; K = 1
+        and the rest 0 beyond the deployed joints): body plus full-span FJMs, their
+        stiffness-weighted rest angle, and the rail tips with their weighted rest and
+        dead band (from :meth:`_fjm_terms`).
+
+        Fast path: the same FJM state as the last call (the servo's re-solves, slack
+        after jam, steer after advance) returns the same (read-only) arrays; the rest
+        shapes are compared by identity (``FjmState.rest`` is replaced by :meth:`_jam`,
+        never written in place; the memo holds them, so no id is reused)."""
+        if self.reference:
+            return self._stiffness_from(mj, *self._fjm_terms_loop(u))
+        fj = self.fjms
+        key = (self.ell, mj, u.tobytes(), tuple(
+            (f.jammed, f.depth, f.index in self.riding) for f in fj))
         memo = getattr(self, "_fjm_memo", None)
-        if memo is None or memo[0] != key:
-            memo = self._fjm_memo = (key, self._fjm_terms_vec(u))
-        return tuple(a.copy() for a in memo[1])
+        if (memo is None or memo[0] != key or len(memo[1]) != len(fj)
+                or not all(a is f.rest for a, f in zip(memo[1], fj, strict=True))):
+            out = self._stiffness_from(mj, *self._fjm_terms_vec(u))
+            for a in out:
+                a.flags.writeable = False
+            memo = self._fjm_memo = (key, tuple(f.rest for f in fj), out)
+        return memo[2]
+
+    def _stiffness_from(self, mj, Kf, KQ, Kt, KQt, KDt):
+        """:meth:`_joint_stiffness` from the FJM terms of :meth:`_fjm_terms`."""
+        n = self.N
+        K = np.ones(n)
+        K[:mj] = self.params.k_body + Kf
+        Q = np.zeros(n)
+        Q[:mj] = KQ / K[:mj]
+        # rail tips with their dead band (additive, M3)
+        Kt_, Qt_, Dt_ = np.zeros(n), np.zeros(n), np.zeros(n)
+        Kt_[:mj] = Kt
+        nz_ = Kt > 0
+        Qt_[:mj][nz_] = KQt[nz_] / Kt[nz_]
+        Dt_[:mj][nz_] = KDt[nz_] / Kt[nz_]
+        return K, Q, Kt_, Qt_, Dt_
 
     def _fjm_terms_vec(self, u):
         """:meth:`_fjm_terms_loop` on (n_fjm, len(u)) arrays: every expression of the loop
@@ -294,20 +326,9 @@ class FtlSimulator:
     def _params(self, q_guess):
         sl, P = self.sl, self.base_p.copy()
         mj, frac, u = self._joint_world()
-        Kf, KQ, Kt, KQt, KDt = self._fjm_terms(u)
-        K, Q = P[sl["K"]], P[sl["Q"]]            # views: filled in place
-        K[:mj] = self.params.k_body + Kf
-        K[mj:] = 1.0
-        Q[:mj] = KQ / K[:mj]
-        Q[mj:] = 0.0
-        # rail tips with their dead band (additive, M3)
-        n = self.N
-        Kt_, Qt_, Dt_ = np.zeros(n), np.zeros(n), np.zeros(n)
-        Kt_[:mj] = Kt
-        nz_ = Kt > 0
-        Qt_[:mj][nz_] = KQt[nz_] / Kt[nz_]
-        Dt_[:mj][nz_] = KDt[nz_] / Kt[nz_]
-        P[sl["Kt"]], P[sl["Qt"]], P[sl["dbt"]] = Kt_, Qt_, Dt_
+        K, Q, Kt, Qt, Dt = self._joint_stiffness(mj, u)
+        P[sl["K"]], P[sl["Q"]] = K, Q
+        P[sl["Kt"]], P[sl["Qt"]], P[sl["dbt"]] = Kt, Qt, Dt
         on = P[sl["seg_on"]]
         on[:mj] = 1.0
         on[mj:] = 0.0
@@ -711,6 +732,78 @@ class FtlSimulator:
 
     # ------------------------------------------------------------------ friction loads
     def _friction_loads(self, sliders, direction):
+        """:meth:`_friction_loads_loop` (the definition; the reference path uses it),
+        on the fast path computed for all ``sliders`` at once
+        (:meth:`_friction_loads_vec`: the same operations; speed, issue 4)."""
+        if self.reference:
+            return self._friction_loads_loop(sliders, direction)
+        return self._friction_loads_vec(sliders, direction)
+
+    def _fric_consts(self):
+        """Per-channel constants of :func:`fjm_friction_mean` (built once): channel
+        azimuths (n_fjm, 1) rad, ``phi`` of eq. (1) (n_fjm, 1) rad, ``cos(psi) /
+        cos(phi)`` (n_fjm, 1), the passage length at 10 deg (n_fjm, 1) m."""
+        fc = getattr(self, "_fc", None)
+        if fc is None:
+            spec = self.spec
+            azs = np.asarray(spec.fjm_azimuths, float).reshape(-1, 1)
+            psi = spec.fjm_polar
+            phi = np.arctan(np.tan(psi) * np.cos(azs))
+            fc = self._fc = (azs, phi, np.cos(psi) / np.cos(phi),
+                             fjm_passage(_GENTLE, azs, psi, spec.cap_radius))
+        return fc
+
+    def _fric_mean(self, bend):
+        """:func:`fjm_friction_mean` for bends (m,) rad, with the per-channel constants of
+        :meth:`_fric_consts` (the same operations in the same order, bit-identical)."""
+        azs, phi, ratio, l10 = self._fric_consts()
+        pr = self.params
+        b = bend[None, :]
+        over = _GENTLE + smooth_pos(b - _GENTLE, 1e-3)
+        lb = 2 * self.spec.cap_radius * (1 - ratio * np.cos(phi - over / 2))
+        excess = np.maximum(lb - l10, 0.0)
+        fr = (pr.fjm_friction_base + pr.fjm_friction_per_rad * b
+              + pr.fjm_offset_friction * excess)
+        return fr.sum(0) / len(azs)
+
+    def _friction_loads_vec(self, sliders, direction):
+        """:meth:`_friction_loads_loop` on (n_sliders, m_j) arrays, the sliders' loads
+        added in their order.  Keep in step with the loop version:
+        tests/test_mechanics_numerics.py compares the two."""
+        mj, frac, u = self._joint_world()
+        F = np.zeros((self.N, 2))
+        mom = np.zeros(self.N)
+        if mj == 0 or not sliders:
+            return F, mom
+        get = self.z_by_body.get
+        q = np.array([get(b, 0.0) for b in range(mj - 1, -1, -1)], float)
+        e2 = self.env.entry[2]
+        phi = e2 + np.cumsum(q)     # rolling caps add no rotation
+        tdir = np.empty((mj, 2))
+        tdir[:, 0] = np.cos(phi)
+        tdir[:, 1] = np.sin(phi)
+        tprev = np.empty((mj, 2))
+        tprev[0] = (math.cos(e2), math.sin(e2))
+        tprev[1:] = tdir[:-1]
+        fric = self._fric_mean(np.abs(q))
+        rho = self.spec.fjm_radial
+        fj, riding = self.fjms, self.riding
+        depth = np.array([self.ell if fi in riding else fj[fi - 1].depth for fi in sliders],
+                         float)
+        span = np.minimum(np.maximum(depth[:, None] - u[None, :], 0.0), 1.0)
+        mag = span * fric
+        s_dist = -direction * (np.cumsum(mag[:, ::-1], axis=1)[:, ::-1] - mag)
+        s_prox = s_dist - direction * mag
+        add = s_dist[:, :, None] * tdir[None] - s_prox[:, :, None] * tprev[None]
+        cm = np.array([-(rho * math.cos(fj[fi - 1].azimuth)) * direction for fi in sliders])
+        dm = cm[:, None] * mag
+        Fm, mm = F[:mj], mom[:mj]
+        for k in range(len(sliders)):
+            Fm += add[k]
+            mm += dm[k]
+        return F, mom
+
+    def _friction_loads_loop(self, sliders, direction):
         """Dead loads (F (N,2) at the joint contact points, couple (N,)) on the body of the
         FJMs ``sliders`` (index list) sliding through the joints they span: direction +1 an
         FJM pushed forward by its motor (extension), -1 the jammed rails retracted by their

@@ -1231,8 +1231,8 @@ class _NumericFns:
         """The report at (z, P) and the compiled sample assignment into ``P`` (in
         place; ``ctx``/``dctx`` as ``jsnake_report_assign`` takes them, ``outs`` the
         addresses of its idx, s, X, ring_of buffers): ``(report dict, return code)``
-        (code != 0: P's assignment slices are untouched, the caller runs numpy), or None
-        without a driver."""
+        (code != 0: P's assignment slices are untouched, the caller runs numpy with the
+        report; code 0: the report is None), or None without a driver."""
         if self._pending is not None:
             self._swap()
         if self._newton is None:
@@ -1240,7 +1240,9 @@ class _NumericFns:
         self._nz0[:] = z
         rc = self._newton[3](self._ptr[0], P.ctypes.data, self._sptr,
                              self._ptr[4], ctx, dctx, mj, frac, *outs)
-        return self._ev(), rc
+        # the report is only needed by the caller's numpy fallback (rc != 0): building
+        # its dict otherwise costs ~3 us a state for nothing (speed, issue 4)
+        return (self._ev() if rc != 0 else None), rc
 
     def resjac(self, z, p):
         if self._pending is not None:

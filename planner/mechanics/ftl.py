@@ -253,8 +253,13 @@ class FtlSimulator:
         Kt_, Qt_, Dt_ = np.zeros(n), np.zeros(n), np.zeros(n)
         Kt_[:mj] = Kt
         nz_ = Kt > 0
-        Qt_[:mj][nz_] = KQt[nz_] / Kt[nz_]
-        Dt_[:mj][nz_] = KDt[nz_] / Kt[nz_]
+        if self.reference:
+            Qt_[:mj][nz_] = KQt[nz_] / Kt[nz_]
+            Dt_[:mj][nz_] = KDt[nz_] / Kt[nz_]
+        elif nz_.any():
+            # the same quotients where Kt > 0, zeros elsewhere (speed, issue 4)
+            np.divide(KQt, Kt, out=Qt_[:mj], where=nz_)
+            np.divide(KDt, Kt, out=Dt_[:mj], where=nz_)
         return K, Q, Kt_, Qt_, Dt_
 
     def _fjm_terms_vec(self, u):
@@ -271,13 +276,25 @@ class FtlSimulator:
         jam = np.array([f.jammed for f in fj], bool)[:, None]
         phi = np.minimum(np.maximum(depth[:, None] - u[None, :], 0.0), 1.0)
         rest = np.zeros((len(fj), n))
+        # the rest shape up to the FJM's depth, zeros beyond (n_path + 2), kept per FJM
+        # while its rest array (replaced by _jam, never written in place) and depth stay
+        ec = self.__dict__.get("_ext_cache")
+        if ec is None:
+            ec = self._ext_cache = {"grid": np.arange(self.n_path + 2).astype(float)}
+        grid = ec["grid"]
         for i, f in enumerate(fj):
             if f.jammed:
-                ext = np.zeros(self.n_path + 2)
                 nd = int(math.floor(float(depth[i]) + 1e-9))
-                ext[:nd] = f.rest[:nd]
-                rest[i] = np.interp(u, np.arange(len(ext)), ext)
-        tip = (phi > 0.0) & (phi < 1.0 - 1e-9) & (half > 0.0) & jam
+                c = ec.get(i)
+                if c is None or c[0] is not f.rest or c[1] != nd:
+                    ext = np.zeros(self.n_path + 2)
+                    ext[:nd] = f.rest[:nd]
+                    c = ec[i] = (f.rest, nd, ext)
+                rest[i] = np.interp(u, grid, c[2])
+        if half > 0.0:
+            tip = (phi > 0.0) & (phi < 1.0 - 1e-9) & jam
+        else:
+            tip = np.zeros(phi.shape, bool)
         full = jam & ~tip
         pkj = phi * kj
         kt = np.where(tip, pkj, 0.0)
@@ -323,28 +340,43 @@ class FtlSimulator:
                 Ksum += phi * kr
         return Ksum, KQ, Kt, KQt, KDt
 
+    def _param_consts(self):
+        """Per-simulator constants of :meth:`_params` (built once): the parameter slices
+        and, per number of deployed joints m (0..N), the seg_on and tendon-coupling
+        slices as rows (N + 1, N)."""
+        pc = getattr(self, "_pc", None)
+        if pc is None:
+            sl, n = self.sl, self.N
+            on = np.tril(np.ones((n + 1, n)), -1)          # row m: 1 for i < m
+            tc = on * self.params.tendon_coupling
+            tc[on == 0] = 0.0
+            pc = self._pc = (tuple(sl[k] for k in (
+                "K", "Q", "Kt", "Qt", "dbt", "seg_on", "s_first", "tc", "steer", "pull",
+                "kt", "load_F", "load_m")), on, tc)
+        return pc
+
     def _params(self, q_guess):
-        sl, P = self.sl, self.base_p.copy()
+        """The model's parameter vector (layout.size,) for the current state: the
+        static part, joint stiffness and rest angles (body + FJMs), deployed segments,
+        entry stub length (m), tendon coupling / hold / pull (m) / stiffness, and the
+        dead loads of sliding FJMs.  Returns ``(P, m_j, u (m_j,) slots)``."""
+        P = self.base_p.copy()
         mj, frac, u = self._joint_world()
-        K, Q, Kt, Qt, Dt = self._joint_stiffness(mj, u)
-        P[sl["K"]], P[sl["Q"]] = K, Q
-        P[sl["Kt"]], P[sl["Qt"]], P[sl["dbt"]] = Kt, Qt, Dt
-        on = P[sl["seg_on"]]
-        on[:mj] = 1.0
-        on[mj:] = 0.0
-        P[sl["s_first"]] = frac * self.L
+        (sK, sQ, sKt, sQt, sD, son, ss, stc, sst, spu, skt, sLF, sLm), on, tc = \
+            self._param_consts()
+        P[sK], P[sQ], P[sKt], P[sQt], P[sD] = self._joint_stiffness(mj, u)
+        P[son] = on[mj]
+        P[ss] = frac * self.L
         # tendon (anchored in the tip segment: one tension through every deployed joint)
-        tc = P[sl["tc"]]
-        tc[:mj] = self.params.tendon_coupling
-        tc[mj:] = 0.0
-        P[sl["steer"]] = self.tendon_held if mj else 0.0
-        P[sl["pull"]] = self.tendon_pull
-        P[sl["kt"]] = self.params.k_tendon
+        P[stc] = tc[mj]
+        P[sst] = self.tendon_held if mj else 0.0
+        P[spu] = self.tendon_pull
+        P[skt] = self.params.k_tendon
         # dead loads
         if self.loads is not None:
             F, mom = self.loads
-            P[sl["load_F"]] = F.ravel()
-            P[sl["load_m"]] = mom
+            P[sLF] = F.ravel()
+            P[sLm] = mom
         return P, mj, u
 
     def _ring_arrays(self):
@@ -927,21 +959,28 @@ class FtlSimulator:
 
     def _wall_friction_loads(self, P, mj):
         """Coulomb friction of the advancing body on the walls (dead loads at the samples,
-        from the last contact forces of the same body segments): ``-mu f_n t``."""
+        from the last contact forces of the same body segments): ``-mu f_n t``.  Returns
+        (N S 2,) N, sample-major (x, y); zero for body segments without contact forces
+        yet."""
         S = len(SAMPLE_T)
         F = np.zeros((self.N * S, 2))
         mu = self.params.mu_wall
         if mu <= 0 or not mj:
             return F.ravel()
-        phi = np.zeros(self.N)
-        for i in range(mj):
-            phi[i] = self.phi_by_body.get(mj - 1 - i, 0.0)
-        for i in range(mj):
-            f = self.fn_by_body.get(mj - 1 - i)
-            if f is None:
-                continue
-            t = np.array([math.cos(phi[i]), math.sin(phi[i])])
-            F[i * S:(i + 1) * S] = -mu * f[:, None] * t[None, :]
+        gf, gp = self.fn_by_body.get, self.phi_by_body.get
+        ids = range(mj - 1, -1, -1)
+        fs = [gf(b) for b in ids]
+        have = [f is not None for f in fs]
+        if not any(have):
+            return F.ravel()
+        zero = np.zeros(S)
+        fm = np.array([f if h else zero for f, h in zip(fs, have, strict=True)], float)
+        ph = [gp(b, 0.0) for b in ids]
+        t = np.array([[math.cos(p), math.sin(p)] for p in ph], float)
+        Fv = F[: mj * S].reshape(mj, S, 2)
+        Fv[:] = (-mu * fm)[:, :, None] * t[:, None, :]
+        if not all(have):
+            Fv[~np.array(have)] = 0.0
         return F.ravel()
 
     def tendon_passage(self, q, sigma):

@@ -687,8 +687,7 @@ class FtlSimulator:
         if self.mode == "tdcr" or self.params.mu_wall > 0:
             # ev's arrays are its own (reports are fresh copies): views are safe to keep
             self._keep_contacts(ev, mj, copy=False)
-        nr = len(self.rings)
-        N = self.spec.segment_count
+        nr, N, S, rsc, rhc, rix, ph_s = self._record_consts()
         ring_force = np.zeros((nr, N))
         passing = np.zeros((nr, N), bool)
         stub_pole = self._stub_pole(P)
@@ -696,7 +695,6 @@ class FtlSimulator:
             pts = np.empty((mj + 1, 2))
             pts[0] = stub_pole
             pts[1:] = ev["pp"][:mj]
-            S = len(SAMPLE_T)
             # route arc length of the samples from the assignment the solve used (the body
             # moves laterally by < 1 mm in a solve)
             s_samp = self._last_s[: mj * S].reshape(mj, S)
@@ -704,9 +702,7 @@ class FtlSimulator:
             rf = samp[mj * S:]
             if nr:
                 # body segment b = mj - 1 - i (head = 0): reverse the chain order
-                rs, rh = self._ring_arrays()[:2]
-                rsc, rhc = rs[:, None], rh[:, None]
-                mine = self._ring_of[mj - 1::-1] == np.arange(nr)[:, None]
+                mine = self._ring_of[mj - 1::-1] == rix
                 ring_force[:, :mj] = np.where(mine, rf[::-1], 0.0)
                 passing[:, :mj] = ((s_samp[::-1, 0] - rhc <= rsc)
                                    & (rsc <= s_samp[::-1, -1] + rhc))
@@ -717,7 +713,10 @@ class FtlSimulator:
             pts = stub_pole[None, :]
             wall = peak = 0.0
             tip_s = float(self.env.project_s(stub_pole)[0])
-        phase = 1 + sum(1 for r in self.rings[1:] if tip_s >= r.s - 0.5 * r.thickness)
+        phase = 1
+        for t in ph_s:
+            if tip_s >= t:
+                phase += 1
         rects = None
         if self.record_rects:
             rects = self._rects(ev, mj, stub_pole, P)
@@ -725,6 +724,20 @@ class FtlSimulator:
             kind, self.cycle_index, self.ell, tip_s, phase, float(duration),
             z[:mj].astype(float), pts, ring_force, passing, wall, peak,
             float(z[self.N:].max()) if mj else 0.0, float(res), rects))
+
+    def _record_consts(self):
+        """Per-simulator constants of :meth:`_record` (built once): number of rings,
+        of robot segments, of samples per segment, ring arc lengths (nr, 1) m, half
+        thicknesses (nr, 1) m, ring indices (nr, 1), and the tip arc lengths (m) from
+        which the phases 2.. start (the entry ring of every ring after the first)."""
+        rc = self.__dict__.get("_rc")
+        if rc is None:
+            rs, rh = self._ring_arrays()[:2]
+            nr = len(self.rings)
+            rc = self._rc = (nr, self.spec.segment_count, len(SAMPLE_T), rs[:, None],
+                             rh[:, None], np.arange(nr)[:, None],
+                             tuple(r.s - 0.5 * r.thickness for r in self.rings[1:]))
+        return rc
 
     def _keep_contacts(self, ev, mj, copy):
         """Remember the sample contact forces (N) and headings (rad) of the deployed body

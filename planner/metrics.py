@@ -41,6 +41,42 @@ def force_table(ring_names, records, nt_threshold: float = 1e-3, n_phases: int =
     """
     names = list(ring_names)
     recs = list(records)
+    try:
+        rf = np.array([r.ring_force for r in recs], float)
+        ps = np.array([r.passing for r in recs], bool)
+    except ValueError:      # ragged (records of different robots): the plain loop
+        rf = ps = None
+    if rf is None or rf.ndim != 3 or ps.shape != rf.shape or rf.shape[1] < len(names):
+        return _force_table_loop(names, recs, nt_threshold, n_phases)
+    # all states at once (speed, issue 4): per ring and phase the same time-weighted
+    # sums as the loop, over the same states in the same order
+    phase = np.array([r.phase for r in recs])
+    w = np.array([max(float(r.duration), 1e-6) for r in recs])
+    anyp = ps.any(2)                                    # (n_states, n_rings)
+    out = {}
+    for k, name in enumerate(names):
+        row = {}
+        for ph in range(1, n_phases + 1):
+            sel = np.nonzero((phase == ph) & anyp[:, k])[0]
+            if not len(sel):
+                row[f"phase{ph}"] = None
+                continue
+            mask, ws = ps[sel, k], w[sel, None]
+            num = np.zeros(rf.shape[2])
+            den = np.zeros(rf.shape[2])
+            for a, b in zip(np.where(mask, ws * rf[sel, k], 0.0), np.where(mask, ws, 0.0),
+                            strict=True):
+                num += a
+                den += b
+            means = np.where(den > 0, num / np.maximum(den, 1e-300), 0.0)
+            best = float(means.max())
+            row[f"phase{ph}"] = best if best >= nt_threshold else 0.0
+        out[name] = row
+    return out
+
+
+def _force_table_loop(names, recs, nt_threshold, n_phases) -> dict:
+    """:func:`force_table` one state at a time (records of any shapes)."""
     out = {}
     for k, name in enumerate(names):
         row = {}

@@ -397,3 +397,28 @@ def test_friction_loads_vectorised_equals_the_loop(direction):
             np.testing.assert_array_equal(b, a)
         nonzero += int(np.count_nonzero(loop[0]))
     assert nonzero > 0
+
+
+def test_force_table_vectorised_equals_the_loop():
+    """metrics.force_table (all states at once) gives the per-state loop's Table II cells
+    exactly, for random phases, durations (zero ones too), passing masks and forces,
+    including checkpoints and phases no segment passes (None) and means below the
+    no-touch threshold (0)."""
+    from types import SimpleNamespace
+
+    from planner import metrics
+    rng = np.random.default_rng(2)
+    kinds = set()
+    for _ in range(30):
+        nr, n, m = int(rng.integers(1, 4)), 12, int(rng.integers(1, 60))
+        recs = [SimpleNamespace(
+            phase=int(rng.integers(1, 4)), duration=float(rng.choice([0.0, rng.uniform(0, 3)])),
+            ring_force=np.where(rng.random((nr, n)) < 0.5, 0.0, rng.uniform(0, 0.01, (nr, n))),
+            passing=rng.random((nr, n)) < 0.15) for _ in range(m)]
+        names = [f"r{k}" for k in range(nr)]
+        fast = metrics.force_table(names, recs, 1e-3)
+        loop = metrics._force_table_loop(names, recs, 1e-3, 3)
+        assert fast == loop
+        kinds.update("none" if v is None else "zero" if v == 0 else "force"
+                     for row in loop.values() for v in row.values())
+    assert kinds == {"none", "zero", "force"}

@@ -295,8 +295,15 @@ class FtlSimulator:
             tip = (phi > 0.0) & (phi < 1.0 - 1e-9) & jam
         else:
             tip = np.zeros(phi.shape, bool)
-        full = jam & ~tip
         pkj = phi * kj
+        if not tip.any():
+            # no rail tip inside a segment (every state but the advance sub-steps): the
+            # tip rows are zeros (their sums 0, up to the sign of zero: only read where
+            # Kt > 0), full = jam
+            rows = np.stack([np.where(jam, pkj, phi * kr), np.where(jam, pkj * rest, 0.0)])
+            Ksum, KQ = np.add.reduce(rows, axis=1)
+            return Ksum, KQ, np.zeros(n), np.zeros(n), np.zeros(n)
+        full = jam & ~tip
         kt = np.where(tip, pkj, 0.0)
         db = np.where(tip, half / np.maximum(phi * self.L, 1e-9) - half / self.L, 0.0)
         rows = np.stack([np.where(full, pkj, np.where(jam, 0.0, phi * kr)),

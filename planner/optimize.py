@@ -2072,12 +2072,16 @@ def verify_plan(problem, bends, *, tol: float = 2e-5) -> dict:
 #: the defaults.  "full" (default) is the search that gives the best plans measured;
 #: "fast" trades force for time (``bench/plan.md``, "Effort"): one warm start (the one
 #: the simulation predicts lower, one segment per cycle), at most ``local_max`` partitions
-#: of the local search, ``max_outer`` linearisations of the refinement, and screening
-#: solves that do not simulate their start (``ChainNLP.screen_start_merit``).
+#: of the local search, ``max_outer`` linearisations of the refinement, screening
+#: solves that do not simulate their start (``ChainNLP.screen_start_merit``), and
+#: ``explore`` sampled competitors in :func:`choose_by_simulation` (``jsnake plan``
+#: passes it; measured with mechanics M3.1 on c_gentle, s_sharp, spiral_sharp: the same
+#: fast plans with 0 as with 4 samples, 0.4-0.6 s less CPU).
+EXPLORE_FAST = 0
 EFFORTS: dict[str, dict] = {
     "full": {},
     "fast": {"second_start": False, "max_outer": 1, "local_max": 4,
-             "screen_start_merit": False},
+             "screen_start_merit": False, "explore": EXPLORE_FAST},
 }
 
 

@@ -115,7 +115,7 @@ def _plans(progress, repeats):
             t0 = time.process_time()
             rfast = O.optimize(prob, sr, simulate=False, effort="fast")
             t_fast = time.process_time() - t0
-            rfast = O.choose_strategy(prob, rfast)
+            rfast = O.choose_strategy(prob, rfast, explore=O.EFFORTS["fast"].get("explore"))
             fast = {"peak": _peak_mean(rfast.predicted)[0], "cpu": t_fast,
                     "sims": rfast.solver.get("force_model_stats", {}).get("simulations"),
                     "partition": list(rfast.partition), "strategy": rfast.strategy}
@@ -462,8 +462,9 @@ def run(args, progress) -> str:
     L += ["", "## Effort (`jsnake plan --effort full|fast`)", "",
           "The default (full) against the fast budget (`planner.optimize.EFFORTS`: one warm "
           f"start, at most {O.EFFORTS['fast']['local_max']} local-search partitions, one "
-          "refinement step, screening solves "
-          "without the start's simulation), per 2D problem: the chosen plan's simulated "
+          "refinement step, screening solves without the start's simulation, "
+          f"{O.EFFORTS['fast']['explore']} sampled competitors instead of "
+          f"{O.EXPLORE_SAMPLES}), per 2D problem: the chosen plan's simulated "
           "peak after the discrete choices and the CPU time of `optimize` (s, in-process, "
           "from an empty simulation memo).  c_sharp and s_gentle are evaluation-only: the "
           "fast budget was chosen on c_gentle, s_sharp and spiral_sharp.", "",

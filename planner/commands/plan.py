@@ -166,9 +166,10 @@ def _optimize_arguments(p) -> None:
     p.add_argument("--effort", choices=["full", "fast"], default="full",
                    help="optimiser effort: full (default: the search that gave the lowest "
                         "predicted forces measured) or fast (one warm start, a shorter "
-                        "partition search, one refinement step: about a third of the time; "
-                        "on the paper channels 0.97-1.22x the full effort's predicted peak, "
-                        "bench/plan.md); recorded in solver.optimize.effort")
+                        "partition search, one refinement step, no sampled competitors: "
+                        "about a third of the time for plans whose predicted peak may be "
+                        "higher, measured in bench/plan.md 'Effort'); recorded in "
+                        "solver.optimize.effort")
     p.add_argument("--on-optimize-failure", choices=["search-path", "fail"],
                    default="search-path",
                    help="when no optimised plan passes the independent check: plan the "
@@ -262,8 +263,10 @@ def _optimise_and_predict(ctx, O, strategy, opts, policy):
         # discrete choices by the full simulation (partition shortlist, FJM order)
         progress("optimise: discrete choices by simulation (partition shortlist"
                  + (", FJM order ES1..ES4)" if strategy is None and a.mode == "fjm" else ")"))
-        res = O.choose_by_simulation(ctx.problem, res, progress=progress, companion=True,
-                                     strategies=None if strategy is None else [strategy])
+        res = O.choose_by_simulation(
+            ctx.problem, res, progress=progress, companion=True,
+            strategies=None if strategy is None else [strategy],
+            explore=O.EFFORTS[getattr(a, "effort", "full")].get("explore"))
     # the other mode on the same path and cycles, so the plan carries both predictions
     order = O.strategy_order(strategy or "ES1", ctx.problem.robot.fjm_count)
     fcyc = [O.Cycle(segments=c.segments, bend=c.bend, direction=c.direction,

@@ -2281,6 +2281,9 @@ def optimize(problem, search_result=None, mode: str = "fjm", solver: str = "ipop
         "model_agreement": _agreement_summary(records),
         "warm_start": warm_source,
         "effort": effort,
+        # the user's partition limits, which the discrete choices must keep too
+        "max_cycle_segments": kmax,
+        "partitions": partitions if isinstance(partitions, str) else "list",
     }
     if hasattr(fm, "stats"):
         solver_info["force_model_stats"] = dict(fm.stats)
@@ -2627,8 +2630,12 @@ def choose_by_simulation(problem, result: OptimizeResult, strategies=None, *,
         rc = reference_candidate(problem, like=cands[0][1])
         if rc is not None:
             cands.append((rc[0], rc[1], "reference"))
-    # seeded random feasible plans compete too (source "sampled"; explore_candidates)
-    cands += explore_candidates(problem, cands[0][1], explore)
+    # seeded random feasible plans compete too (source "sampled"; explore_candidates),
+    # within the partition limits the optimisation was given: cycles of at most
+    # max_cycle_segments slots, and none with --partitions single or an explicit list
+    kmax = int(result.solver.get("max_cycle_segments", 4))
+    if result.solver.get("partitions", "dp") in ("dp", "exhaustive"):
+        cands += explore_candidates(problem, cands[0][1], explore, max_len=min(4, kmax))
     short = []
     best = best_ns = best_row = None
     chosen_fi = 0
@@ -2657,6 +2664,15 @@ def choose_by_simulation(problem, result: OptimizeResult, strategies=None, *,
                        record_rects=False)
         if pred is None:
             return result
+        if pred.status != "ok":
+            # an unconverged prediction is no evidence for a plan: it never competes (the
+            # trust-region loop counts such a simulation as an infinite force too)
+            short.append({"partition": list(part), "source": source,
+                          "rejected": [f"prediction {pred.status}"]})
+            if progress:
+                progress(f"candidate {source} {list(part)} rejected: its simulation is "
+                         f"{pred.status}")
+            continue
         sc, peak, mean, dur = score(pred, part)
         short.append({"partition": list(part), "source": source, "peak_mN": peak,
                       "mean_mN": mean, "duration_s": dur, "score": sc,
@@ -2712,6 +2728,11 @@ def choose_by_simulation(problem, result: OptimizeResult, strategies=None, *,
             sc, peak, mean, _dur = score(pred, part)
             table.append({"strategy": s_, "peak_mN": peak, "mean_mN": mean,
                           "time_s": time.perf_counter() - t0})
+            if pred.status != "ok":        # never chosen (see the ES1 round)
+                table[-1]["rejected"] = f"prediction {pred.status}"
+                if progress:
+                    progress(f"strategy {s_}: rejected, its simulation is {pred.status}")
+                continue
             if progress:
                 progress(f"strategy {s_}: predicted peak {peak:.1f} mN, mean {mean:.1f} mN"
                          + (f" ({src} {list(part)})" if fi else ""))

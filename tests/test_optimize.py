@@ -510,3 +510,23 @@ def test_dual_warm_resolve_after_reassignment_gives_the_same_solution():
                                atol=1e-6)
     assert recs[True].objective == pytest.approx(recs[False].objective, rel=1e-6)
     assert recs[True].iterations < recs[False].iterations
+
+
+def test_sampled_competitors_keep_the_users_cycle_limit():
+    # Bug (review, session 3): the seeded random competitors of choose_by_simulation were
+    # drawn with cycles of up to 4 slots whatever the optimisation was given, so
+    # `jsnake plan problems/s_sharp.toml --max-cycle-segments 1` wrote cycles
+    # [1, 2, 1, 2, 3, 1, 1, 1] (source "sampled").  Now they keep max_cycle_segments and
+    # are not drawn at all for --partitions single.
+    prob = problem("s_sharp")
+    res = O.optimize(prob, simulate=False, max_cycle_segments=2, effort="fast")
+    assert res.solver["max_cycle_segments"] == 2
+    out = O.choose_by_simulation(prob, res, strategies=["ES1"], explore=8)
+    sampled = [r for r in out.solver["shortlist"] if r["source"] == "sampled"]
+    assert sampled                                  # they did compete
+    assert all(max(r["partition"]) <= 2 for r in sampled)
+    assert max(out.partition) <= 2
+    single = O.optimize(prob, simulate=False, partitions="single", effort="fast")
+    out1 = O.choose_by_simulation(prob, single, strategies=["ES1"], explore=8)
+    assert not [r for r in out1.solver["shortlist"] if r["source"] == "sampled"]
+    assert set(out1.partition) == {1}

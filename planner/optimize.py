@@ -2072,12 +2072,16 @@ def verify_plan(problem, bends, *, tol: float = 2e-5) -> dict:
 #: the defaults.  "full" (default) is the search that gives the best plans measured;
 #: "fast" trades force for time (``bench/plan.md``, "Effort"): one warm start (the one
 #: the simulation predicts lower, one segment per cycle), at most ``local_max`` partitions
-#: of the local search, ``max_outer`` linearisations of the refinement, and screening
-#: solves that do not simulate their start (``ChainNLP.screen_start_merit``).
+#: of the local search, ``max_outer`` linearisations of the refinement, screening
+#: solves that do not simulate their start (``ChainNLP.screen_start_merit``), and
+#: ``explore`` sampled competitors in :func:`choose_by_simulation` (``jsnake plan``
+#: passes it; measured with mechanics M3.1 on c_gentle, s_sharp, spiral_sharp: the same
+#: fast plans with 0 as with 4 samples, 0.4-0.6 s less CPU).
+EXPLORE_FAST = 0
 EFFORTS: dict[str, dict] = {
     "full": {},
     "fast": {"second_start": False, "max_outer": 1, "local_max": 4,
-             "screen_start_merit": False},
+             "screen_start_merit": False, "explore": EXPLORE_FAST},
 }
 
 
@@ -2277,6 +2281,9 @@ def optimize(problem, search_result=None, mode: str = "fjm", solver: str = "ipop
         "model_agreement": _agreement_summary(records),
         "warm_start": warm_source,
         "effort": effort,
+        # the user's partition limits, which the discrete choices must keep too
+        "max_cycle_segments": kmax,
+        "partitions": partitions if isinstance(partitions, str) else "list",
     }
     if hasattr(fm, "stats"):
         solver_info["force_model_stats"] = dict(fm.stats)
@@ -2623,8 +2630,12 @@ def choose_by_simulation(problem, result: OptimizeResult, strategies=None, *,
         rc = reference_candidate(problem, like=cands[0][1])
         if rc is not None:
             cands.append((rc[0], rc[1], "reference"))
-    # seeded random feasible plans compete too (source "sampled"; explore_candidates)
-    cands += explore_candidates(problem, cands[0][1], explore)
+    # seeded random feasible plans compete too (source "sampled"; explore_candidates),
+    # within the partition limits the optimisation was given: cycles of at most
+    # max_cycle_segments slots, and none with --partitions single or an explicit list
+    kmax = int(result.solver.get("max_cycle_segments", 4))
+    if result.solver.get("partitions", "dp") in ("dp", "exhaustive"):
+        cands += explore_candidates(problem, cands[0][1], explore, max_len=min(4, kmax))
     short = []
     best = best_ns = best_row = None
     chosen_fi = 0
@@ -2653,6 +2664,15 @@ def choose_by_simulation(problem, result: OptimizeResult, strategies=None, *,
                        record_rects=False)
         if pred is None:
             return result
+        if pred.status != "ok":
+            # an unconverged prediction is no evidence for a plan: it never competes (the
+            # trust-region loop counts such a simulation as an infinite force too)
+            short.append({"partition": list(part), "source": source,
+                          "rejected": [f"prediction {pred.status}"]})
+            if progress:
+                progress(f"candidate {source} {list(part)} rejected: its simulation is "
+                         f"{pred.status}")
+            continue
         sc, peak, mean, dur = score(pred, part)
         short.append({"partition": list(part), "source": source, "peak_mN": peak,
                       "mean_mN": mean, "duration_s": dur, "score": sc,
@@ -2708,6 +2728,11 @@ def choose_by_simulation(problem, result: OptimizeResult, strategies=None, *,
             sc, peak, mean, _dur = score(pred, part)
             table.append({"strategy": s_, "peak_mN": peak, "mean_mN": mean,
                           "time_s": time.perf_counter() - t0})
+            if pred.status != "ok":        # never chosen (see the ES1 round)
+                table[-1]["rejected"] = f"prediction {pred.status}"
+                if progress:
+                    progress(f"strategy {s_}: rejected, its simulation is {pred.status}")
+                continue
             if progress:
                 progress(f"strategy {s_}: predicted peak {peak:.1f} mN, mean {mean:.1f} mN"
                          + (f" ({src} {list(part)})" if fi else ""))

@@ -203,11 +203,18 @@ class FtlSimulator:
         return p
 
     def _joint_world(self):
-        """(m_j, s_first in slots, u (m_j,) world positions of the chain joints in slots)."""
+        """(m_j, s_first in slots, u (m_j,) world positions of the chain joints in slots;
+        read-only, the same array while ``ell`` stays)."""
+        jw = self.__dict__.get("_jw")
+        if jw is not None and jw[0] == self.ell:
+            return jw[1]
         mj = int(math.floor(self.ell + 1e-9))
         mj = min(mj, self.N)
         frac = self.ell - mj
-        return mj, frac, frac + np.arange(mj)
+        u = frac + np.arange(mj)
+        u.flags.writeable = False
+        self._jw = (self.ell, (mj, frac, u))
+        return mj, frac, u
 
     def _fjm_terms(self, u):
         """:meth:`_fjm_terms_loop` (the definition; the reference path uses it) computed
@@ -300,16 +307,17 @@ class FtlSimulator:
             # no rail tip inside a segment (every state but the advance sub-steps): the
             # tip rows are zeros (their sums 0, up to the sign of zero: only read where
             # Kt > 0), full = jam
-            rows = np.stack([np.where(jam, pkj, phi * kr), np.where(jam, pkj * rest, 0.0)])
-            Ksum, KQ = np.add.reduce(rows, axis=1)
-            return Ksum, KQ, np.zeros(n), np.zeros(n), np.zeros(n)
+            red = np.add.reduce
+            return (red(np.where(jam, pkj, phi * kr), axis=0),
+                    red(np.where(jam, pkj * rest, 0.0), axis=0),
+                    np.zeros(n), np.zeros(n), np.zeros(n))
         full = jam & ~tip
         kt = np.where(tip, pkj, 0.0)
         db = np.where(tip, half / np.maximum(phi * self.L, 1e-9) - half / self.L, 0.0)
-        rows = np.stack([np.where(full, pkj, np.where(jam, 0.0, phi * kr)),
-                         np.where(full, pkj * rest, 0.0), kt, kt * rest, kt * db])
-        Ksum, KQ, Kt, KQt, KDt = np.add.reduce(rows, axis=1)
-        return Ksum, KQ, Kt, KQt, KDt
+        red = np.add.reduce
+        return (red(np.where(full, pkj, np.where(jam, 0.0, phi * kr)), axis=0),
+                red(np.where(full, pkj * rest, 0.0), axis=0), red(kt, axis=0),
+                red(kt * rest, axis=0), red(kt * db, axis=0))
 
     def _fjm_terms_loop(self, u):
         """Stiffness and stiffness-weighted rest of every FJM at chain joints u (slots).
@@ -794,25 +802,31 @@ class FtlSimulator:
     def _fric_consts(self):
         """Per-channel constants of :func:`fjm_friction_mean` (built once): channel
         azimuths (n_fjm, 1) rad, ``phi`` of eq. (1) (n_fjm, 1) rad, ``cos(psi) /
-        cos(phi)`` (n_fjm, 1), the passage length at 10 deg (n_fjm, 1) m."""
+        cos(phi)`` (n_fjm, 1), the passage length at 10 deg (n_fjm, 1) m, the cap
+        diameter m, the entry heading rad and its (cos, sin), and per FJM index the
+        lever of its channel -rho cos(azimuth) m."""
         fc = getattr(self, "_fc", None)
         if fc is None:
             spec = self.spec
             azs = np.asarray(spec.fjm_azimuths, float).reshape(-1, 1)
             psi = spec.fjm_polar
             phi = np.arctan(np.tan(psi) * np.cos(azs))
+            e2 = self.env.entry[2]
+            rho = spec.fjm_radial
             fc = self._fc = (azs, phi, np.cos(psi) / np.cos(phi),
-                             fjm_passage(_GENTLE, azs, psi, spec.cap_radius))
+                             fjm_passage(_GENTLE, azs, psi, spec.cap_radius),
+                             2 * spec.cap_radius, e2, (math.cos(e2), math.sin(e2)),
+                             {f.index: -(rho * math.cos(f.azimuth)) for f in self.fjms})
         return fc
 
     def _fric_mean(self, bend):
         """:func:`fjm_friction_mean` for bends (m,) rad, with the per-channel constants of
         :meth:`_fric_consts` (the same operations in the same order, bit-identical)."""
-        azs, phi, ratio, l10 = self._fric_consts()
+        azs, phi, ratio, l10, dcap = self._fric_consts()[:5]
         pr = self.params
         b = bend[None, :]
         over = _GENTLE + smooth_pos(b - _GENTLE, 1e-3)
-        lb = 2 * self.spec.cap_radius * (1 - ratio * np.cos(phi - over / 2))
+        lb = dcap * (1 - ratio * np.cos(phi - over / 2))
         excess = np.maximum(lb - l10, 0.0)
         fr = (pr.fjm_friction_base + pr.fjm_friction_per_rad * b
               + pr.fjm_offset_friction * excess)
@@ -829,16 +843,15 @@ class FtlSimulator:
             return F, mom
         get = self.z_by_body.get
         q = np.array([get(b, 0.0) for b in range(mj - 1, -1, -1)], float)
-        e2 = self.env.entry[2]
+        e2, cs2, lever = self._fric_consts()[5:]
         phi = e2 + np.cumsum(q)     # rolling caps add no rotation
-        tdir = np.empty((mj, 2))
-        tdir[:, 0] = np.cos(phi)
-        tdir[:, 1] = np.sin(phi)
-        tprev = np.empty((mj, 2))
-        tprev[0] = (math.cos(e2), math.sin(e2))
-        tprev[1:] = tdir[:-1]
+        # rows: the entry direction, then the heading of every chain segment
+        tt = np.empty((mj + 1, 2))
+        tt[0] = cs2
+        tt[1:, 0] = np.cos(phi)
+        tt[1:, 1] = np.sin(phi)
+        tdir, tprev = tt[1:], tt[:-1]
         fric = self._fric_mean(np.abs(q))
-        rho = self.spec.fjm_radial
         fj, riding = self.fjms, self.riding
         depth = np.array([self.ell if fi in riding else fj[fi - 1].depth for fi in sliders],
                          float)
@@ -847,7 +860,7 @@ class FtlSimulator:
         s_dist = -direction * (np.cumsum(mag[:, ::-1], axis=1)[:, ::-1] - mag)
         s_prox = s_dist - direction * mag
         add = s_dist[:, :, None] * tdir[None] - s_prox[:, :, None] * tprev[None]
-        cm = np.array([-(rho * math.cos(fj[fi - 1].azimuth)) * direction for fi in sliders])
+        cm = np.array([lever[fi] * direction for fi in sliders])
         dm = cm[:, None] * mag
         Fm, mm = F[:mj], mom[:mj]
         for k in range(len(sliders)):
@@ -1075,10 +1088,9 @@ class FtlSimulator:
             z = self._warm(mj)
             self._assign(P, z, mj)
             z, _res = self.model.solve(z, P, reference=self.reference)
-            for i in range(mj):
-                self.z_by_body[mj - 1 - i] = float(z[i])
+            self.z_by_body.update(zip(range(mj - 1, -1, -1), z[:mj].tolist(), strict=True))
             self.T = np.array(z[n:], float)
-            head = float(np.mean(z[mj - kk:mj]))
+            head = float(z[mj - kk:mj].sum() / kk)      # np.mean's sum and quotient
             T = float(z[n + side])
             h_cap, h_ang = T / tmax - 1.0, sgn * (head - cmd) / scale
             h = max(h_cap, h_ang)
@@ -1103,7 +1115,7 @@ class FtlSimulator:
             except np.linalg.LinAlgError:
                 dz = np.zeros(self.model.nz)
             if h_ang >= h_cap:
-                dh = sgn * float(np.mean(dz[mj - kk:mj])) / scale
+                dh = sgn * float(dz[mj - kk:mj].sum() / kk) / scale
             else:
                 dh = float(dz[n + side]) / tmax
             kt = self.params.k_tendon

@@ -373,8 +373,8 @@ def test_fjm_terms_vectorised_equals_the_loop(play):
 @pytest.mark.parametrize("direction", [1.0, -1.0])
 def test_friction_loads_vectorised_equals_the_loop(direction):
     """FtlSimulator._friction_loads_vec (fast path) gives _friction_loads_loop's dead loads
-    exactly, for random depths, riding FJMs, joint angles (bends beyond and below the
-    10 deg of the friction's offset term) and slider sets."""
+    exactly, for random depths, riding FJMs, joint angles (some bends beyond the 10 deg
+    of the friction's offset term, or none) and slider sets."""
     from planner.mechanics import cycles_from_path
     from planner.mechanics.ftl import FtlSimulator
     rng = np.random.default_rng(1)
@@ -384,7 +384,9 @@ def test_friction_loads_vectorised_equals_the_loop(direction):
     for _ in range(100):
         sim = FtlSimulator(SPEC, env, sb, cycles_from_path(sb), "fjm", load_params())
         sim.ell = float(rng.choice([rng.uniform(0, 12), float(rng.integers(0, 13))]))
-        sim.z_by_body = {b: float(rng.uniform(-0.4, 0.4)) for b in range(12)
+        # bends up to 23 deg, or all below the 10 deg of the offset term
+        amp = float(rng.choice([0.4, 0.17]))
+        sim.z_by_body = {b: float(rng.uniform(-amp, amp)) for b in range(12)
                          if rng.random() < 0.9}
         for f in sim.fjms:
             f.depth = float(rng.uniform(0, 12))

@@ -238,7 +238,8 @@ class FtlSimulator:
         if self.reference:
             return self._stiffness_from(mj, *self._fjm_terms_loop(u))
         fj = self.fjms
-        key = (self.ell, mj, u.tobytes(), tuple(
+        # u is a function of ell (_joint_world)
+        key = (self.ell, mj, len(u), tuple(
             (f.jammed, f.depth, f.index in self.riding) for f in fj))
         memo = getattr(self, "_fjm_memo", None)
         if (memo is None or memo[0] != key or len(memo[1]) != len(fj)
@@ -257,7 +258,7 @@ class FtlSimulator:
         Q = np.zeros(n)
         Q[:mj] = KQ / K[:mj]
         # rail tips with their dead band (additive, M3)
-        Kt_, Qt_, Dt_ = np.zeros(n), np.zeros(n), np.zeros(n)
+        Kt_, Qt_, Dt_ = np.zeros((3, n))
         Kt_[:mj] = Kt
         nz_ = Kt > 0
         if self.reference:
@@ -824,6 +825,15 @@ class FtlSimulator:
         :meth:`_fric_consts` (the same operations in the same order, bit-identical)."""
         azs, phi, ratio, l10, dcap = self._fric_consts()[:5]
         pr = self.params
+        if not (bend > _GENTLE).any():
+            # no joint beyond 10 deg: theta' = 10 deg exactly, so every channel's excess
+            # passage is exactly 0 and its row is base + per_rad bend; the rows summed
+            # in channel order as fr.sum(0) does
+            x = pr.fjm_friction_base + pr.fjm_friction_per_rad * bend
+            acc = x
+            for _ in range(len(azs) - 1):
+                acc = acc + x
+            return acc / len(azs)
         b = bend[None, :]
         over = _GENTLE + smooth_pos(b - _GENTLE, 1e-3)
         lb = dcap * (1 - ratio * np.cos(phi - over / 2))

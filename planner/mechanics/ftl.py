@@ -764,8 +764,12 @@ class FtlSimulator:
         if copy:
             sf = sf.copy()
         ids = range(mj - 1, -1, -1)
+        phis = ev["phi"][:mj, 0].tolist()
         self.fn_by_body.update(zip(ids, sf, strict=True))
-        self.phi_by_body.update(zip(ids, ev["phi"][:mj, 0].tolist(), strict=True))
+        self.phi_by_body.update(zip(ids, phis, strict=True))
+        # the same rows in chain order: the wall friction of a state with the same m_j
+        # reads exactly these (both dicts are written only here)
+        self._kc_last = (mj, sf, phis)
 
     def _stub_pole(self, P):
         """Distal pole (2,) m of the entry stub for parameters ``P``."""
@@ -1010,19 +1014,24 @@ class FtlSimulator:
         mu = self.params.mu_wall
         if mu <= 0 or not mj:
             return F.ravel()
-        gf, gp = self.fn_by_body.get, self.phi_by_body.get
-        ids = range(mj - 1, -1, -1)
-        fs = [gf(b) for b in ids]
-        have = [f is not None for f in fs]
-        if not any(have):
-            return F.ravel()
-        zero = np.zeros(S)
-        fm = np.array([f if h else zero for f, h in zip(fs, have, strict=True)], float)
-        ph = [gp(b, 0.0) for b in ids]
+        last = self.__dict__.get("_kc_last")
+        if last is not None and last[0] == mj:
+            # every body segment's entries are the last _keep_contacts' rows
+            fm, ph, have = last[1], last[2], None
+        else:
+            gf, gp = self.fn_by_body.get, self.phi_by_body.get
+            ids = range(mj - 1, -1, -1)
+            fs = [gf(b) for b in ids]
+            have = [f is not None for f in fs]
+            if not any(have):
+                return F.ravel()
+            zero = np.zeros(S)
+            fm = np.array([f if h else zero for f, h in zip(fs, have, strict=True)], float)
+            ph = [gp(b, 0.0) for b in ids]
         t = np.array([[math.cos(p), math.sin(p)] for p in ph], float)
         Fv = F[: mj * S].reshape(mj, S, 2)
         Fv[:] = (-mu * fm)[:, :, None] * t[:, None, :]
-        if not all(have):
+        if have is not None and not all(have):
             Fv[~np.array(have)] = 0.0
         return F.ravel()
 

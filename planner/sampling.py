@@ -31,16 +31,40 @@ import math
 import numpy as np
 
 
+def _composition_counts(n: int, max_len: int) -> list:
+    """c[m] = number of compositions of m into parts 1..max_len (Python ints), m = 0..n."""
+    c = [1] + [0] * n
+    for m in range(1, n + 1):
+        c[m] = sum(c[m - k] for k in range(1, min(max_len, m) + 1))
+    return c
+
+
+def _unrank_composition(idx: int, n: int, max_len: int, c: list) -> tuple:
+    """The composition of rank ``idx`` in :func:`planner.optimize.all_partitions`'
+    order (lexicographic, parts ascending first), without enumerating them."""
+    parts, rem = [], n
+    while rem:
+        for k in range(1, min(max_len, rem) + 1):
+            if idx < c[rem - k]:
+                parts.append(k)
+                rem -= k
+                break
+            idx -= c[rem - k]
+    return tuple(parts)
+
+
 def random_partition(rng, n: int, max_len: int) -> tuple:
     """A composition of ``n`` with parts <= ``max_len``: half the draws uniform over all
-    such compositions, half with a new cycle at each slot with probability 0.6 (more
-    short cycles) -- the mixture ``jsnake bench plan-study`` measured."""
-    from .optimize import all_partitions
+    such compositions (unranked from a uniform index: the same draw as indexing
+    ``all_partitions``, whose count grows exponentially with n), half with a new cycle
+    at each slot with probability 0.6 (more short cycles) -- the mixture ``jsnake bench
+    plan-study`` measured."""
     if rng.random() < 0.5:
-        comps = _COMPS.get((n, max_len))
-        if comps is None:
-            comps = _COMPS[(n, max_len)] = [tuple(p) for p in all_partitions(n, max_len)]
-        return comps[int(rng.integers(len(comps)))]
+        c = _composition_counts(n, max_len)
+        total = c[n]
+        idx = (int(rng.integers(total)) if total < 2 ** 62
+               else min(int(rng.random() * total), total - 1))
+        return _unrank_composition(idx, n, max_len, c)
     parts, k = [], 1
     for _ in range(n - 1):
         if k < max_len and rng.random() >= 0.6:
@@ -50,9 +74,6 @@ def random_partition(rng, n: int, max_len: int) -> tuple:
             k = 1
     parts.append(k)
     return tuple(parts)
-
-
-_COMPS: dict = {}
 
 
 def _windows(problem, rows, starts, lens, coarse: bool):
@@ -83,13 +104,15 @@ def _windows(problem, rows, starts, lens, coarse: bool):
     return clr.reshape(R, W).min(axis=1), fk.tip
 
 
-def _sample_batch(problem, parts, rng, grid, step, tries: int = 3) -> list:
+def _sample_batch(problem, parts, rng, grid, step, tries: int = 3, work=None) -> list:
     """Random feasible bends for each partition of ``parts`` (B chains in lockstep,
     cycle by cycle): per chain and cycle the grid bends passing the coarse screen are
     candidates; one is drawn uniformly, jittered within half a grid step and kept when
     the exact clearance (and for the last cycle the NLP's tip bound) holds, else the
     un-jittered value, else another draw (``tries`` in all); a chain with none left
-    dies.  Returns a list (B,) of (n,) bends or None."""
+    dies.  ``work``: a one-element list that accumulates the slot-rows screened (rows x
+    path slots, the cost measure of :func:`sample_feasible_plans`).  Returns a list
+    (B,) of (n,) bends or None."""
     from .optimize import TIP_FRACTION
     lim = problem.bend_limit
     n = sum(parts[0])
@@ -109,6 +132,8 @@ def _sample_batch(problem, parts, rng, grid, step, tries: int = 3) -> list:
         k = np.array([parts[a][lvl[a]] for a in A])
         last = j + k == n
         rows = np.repeat(bends[A], G, axis=0)
+        if work is not None:
+            work[0] += rows.shape[0] * n          # slot-rows screened (cost measure)
         cols = np.arange(n)[None, :]
         blk = ((cols >= np.repeat(j, G)[:, None]) & (cols < np.repeat(j + k, G)[:, None]))
         rows = np.where(blk, np.tile(grid, A.size)[:, None], rows)
@@ -147,13 +172,19 @@ def _sample_batch(problem, parts, rng, grid, step, tries: int = 3) -> list:
 
 def sample_feasible_plans(problem, count: int, *, seed: int = 0, max_len: int = 4,
                           grid_deg: float = 1.0, max_chains: int | None = None,
-                          n: int | None = None, batch: int = 32) -> list:
+                          n: int | None = None, batch: int = 32,
+                          max_cost: float = 6e6, give_up: int = 256) -> list:
     """``count`` seeded random feasible plans of a 2D problem: list of (partition,
     per-slot signed bends (n,) rad), each passing :func:`planner.optimize.verify_plan`
     and the NLP's tip bound (module docstring).  Chains are drawn ``batch`` at a time
     (partitions by :func:`random_partition`); fewer plans when ``max_chains`` (default
-    100 x count + 200) chains were drawn.  ``n``: path slots (default: the robot's segment
-    count)."""
+    100 x count + 200) chains were drawn, when the screening cost (slot-rows screened x
+    channel pieces; the signed distance costs one evaluation per piece) reached
+    ``max_cost`` (default 6e6: 1.6 x what 16 plans cost on the most expensive paper
+    channel, S-Sharp 3.8e6; a 25-slot serpentine polyline channel stops after ~100
+    chains, ~2 s), or when the first ``give_up`` chains gave none (deterministic
+    budgets: a wall-clock limit would make plans depend on the machine).  ``n``: path
+    slots (default: the robot's segment count)."""
     from .optimize import verify_plan
     if problem.dim != 2 or count <= 0:
         return []
@@ -165,11 +196,22 @@ def sample_feasible_plans(problem, count: int, *, seed: int = 0, max_len: int = 
     out: list = []
     drawn = 0
     cap = int(max_chains or 100 * count + 200)
-    while len(out) < count and drawn < cap:
+    STATS["work"] = 0
+    from . import geometry
+    pieces = max(len(geometry.prepare(problem).pieces), 1)
+    work = [0]
+    while len(out) < count and drawn < cap and work[0] * pieces < max_cost:
+        if drawn >= give_up and not out:
+            break
         parts = [random_partition(rng, n, max_len) for _ in range(min(batch, cap - drawn))]
         drawn += len(parts)
-        for part, b in zip(parts, _sample_batch(problem, parts, rng, grid, step),
+        for part, b in zip(parts, _sample_batch(problem, parts, rng, grid, step, work=work),
                            strict=True):
             if b is not None and len(out) < count and not verify_plan(problem, b)["violations"]:
                 out.append((part, b))
+    STATS.update(work=work[0], cost=work[0] * pieces, chains=drawn, plans=len(out))
     return out
+
+
+#: the last :func:`sample_feasible_plans` call: slot-rows screened, chains, plans
+STATS: dict = {}

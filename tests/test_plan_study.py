@@ -199,3 +199,29 @@ def test_regression_s_gentle_sampled_es1_winner_hid_the_nlp_es2_plan_148_vs_184_
                 + w.time * dur + 1e-9
     assert out.solver["chosen_source"] == "nlp"
     assert out.predicted.metrics["peak_wall_force_n"] * 1e3 < min(r["peak_mN"] for r in runner)
+
+
+def test_random_partition_unranks_all_partitions_order():
+    """The uniform composition draw unranks a uniform index in all_partitions' order
+    (the same draw as indexing the enumeration, which grows exponentially with n)."""
+    from planner import sampling
+    for n, L in ((12, 4), (9, 3), (6, 6)):
+        c = sampling._composition_counts(n, L)
+        allp = [tuple(p) for p in opt.all_partitions(n, L)]
+        assert c[n] == len(allp)
+        assert [sampling._unrank_composition(i, n, L, c) for i in range(len(allp))] == allp
+    assert sampling._composition_counts(200, 4)[200] > 2 ** 62      # float path below
+    p = sampling.random_partition(np.random.default_rng(0), 200, 4)
+    assert sum(p) == 200 and max(p) <= 4
+
+
+def test_sampler_budget_bounds_a_long_path():
+    """Regression: on a 50-slot serpentine channel (49 polyline pieces) the first
+    version enumerated every composition of 50 (> 1e14) and never returned; the
+    deterministic budgets (screening cost, give-up after 256 fruitless chains) stop it."""
+    from planner import sampling
+    from planner.benchmarks.plan import serpentine_problem
+    plans = sampling.sample_feasible_plans(serpentine_problem(50), 16, seed=0)
+    st = sampling.STATS
+    assert st["plans"] == len(plans) <= 16
+    assert st["chains"] <= 256

@@ -111,7 +111,15 @@ Formulation
   the same plans and peaks, 0-10 fewer full simulations per ``jsnake plan``); the
   finite-difference resumes of one linearisation can be dealt to forked workers
   (``SimulatedForceModel.fd_workers``, off by default: no gain measured on the shared
-  2-core machine).
+  2-core machine).  The simulation of an accepted trust-region step keeps its per-cycle
+  checkpoints, so the linearisation about it needs no base run of its own (s_sharp: 2
+  base runs instead of 8).  IPOPT's cold solves use the adaptive barrier update and a
+  re-solve after a region re-assignment starts from the previous multipliers
+  (``ChainNLP.dual_resolve``).
+* **Effort.**  ``effort="fast"`` (:data:`EFFORTS`, ``jsnake plan --effort fast``) is an
+  explicit budget that trades force for time: one warm start, a capped local search,
+  one refinement step; the default "full" is the search that gave the best plans
+  (``bench/plan.md``, "Effort", both measured).
 """
 
 from __future__ import annotations
@@ -1313,13 +1321,27 @@ def model_agreement(problem, mode: str = "fjm", *, steps_deg=(1.0, 3.0), n_dirs:
 
 
 # =========================================================================== the NLP
-def _solver_options(solver: str, opts: dict | None, warm: bool, expand: bool = True) -> dict:
+def _solver_options(solver: str, opts: dict | None, warm, expand: bool = True) -> dict:
     o: dict = {"print_time": False, "expand": bool(expand)}
     if solver == "ipopt":
         o["ipopt"] = {"print_level": 0, "sb": "yes", "tol": 1e-8, "constr_viol_tol": 1e-7,
                       "acceptable_tol": 1e-6, "max_iter": 1000}
-        if warm:
+        if warm == "dual":
+            # a re-solve after a region re-assignment, from the previous solution and its
+            # multipliers (the constraint structure is the same; bounds and parameters moved)
+            o["ipopt"].update({"mu_init": 1e-6, "warm_start_init_point": "yes",
+                               "warm_start_bound_push": 1e-6, "warm_start_mult_bound_push": 1e-6,
+                               "warm_start_bound_frac": 1e-6, "warm_start_slack_bound_push": 1e-6,
+                               "warm_start_slack_bound_frac": 1e-6})
+        elif warm:
             o["ipopt"].update({"mu_init": 1e-4, "warm_start_init_point": "no"})
+        else:
+            # a cold start (the first solve of a built NLP): the adaptive barrier update
+            # needs 35-50 % fewer iterations on the serpentine curve (12-200 segments, same
+            # objectives; bench/plan.md "Solve time against path length"); the warm
+            # solves keep the monotone update from a small mu_init (adaptive measured no
+            # fewer iterations there: 5 paper channels, 5090 vs 4883 in all)
+            o["ipopt"]["mu_strategy"] = "adaptive"
     elif solver == "sqpmethod":
         o.update({"qpsol": "qrqp", "print_header": False, "print_iteration": False,
                   "print_status": False, "max_iter": 200, "convexify_strategy": "regularize",
@@ -1649,6 +1671,7 @@ class ChainNLP:
         delta = float(trust) if seq else None
         merit = None
         start_feasible = True
+        lazy_start = False
         if seq:
             fm.mu = self.mu0
             # a start projected onto a new partition is usually infeasible (tip, walls):
@@ -1660,8 +1683,12 @@ class ChainNLP:
             # the start's true merit only matters for a feasible start (an infeasible
             # one accepts the first feasible solve): not evaluated otherwise (the true
             # force costs 4-160 ms per evaluation)
-            merit = (self._true_merit(x, P_reg, fpar, partition) if start_feasible
-                     else float("nan"))
+            # a screening solve may skip the start's merit (``screen_start_merit``
+            # False, effort "fast"): its result is then accepted like a restoration
+            lazy_start = (start_feasible and fparams is not None and max_outer == 1
+                          and not self.screen_start_merit)
+            merit = (self._true_merit(x, P_reg, fpar, partition)
+                     if start_feasible and not lazy_start else float("nan"))
         outer_done = 0
         relin = False
         trials: list = []     # (model merit, true merit, step rad) of every trial step
@@ -1673,6 +1700,7 @@ class ChainNLP:
             x_try = x.copy()
             P_t, lb_t, ub_t, key_t = P_reg, lb, ub, key
             ok = False
+            sol = None
             for rounds in range(max_reassign + 1):  # noqa: B007
                 p = np.concatenate([P_t.reshape(-1, order="F"), np.ravel(fpar)])
                 out = self._eval(x=x_try, p=p)
@@ -1680,9 +1708,12 @@ class ChainNLP:
                 # no trust region until the iterate is feasible (restoration step)
                 lbx, ubx, lbg, ubg = self._bounds(partition, lb_t, ub_t, center=b0,
                                                   radius=delta if start_feasible else None)
-                solver, _ = self._solver(warm)
+                dual = (sol is not None and self.dual_resolve
+                        and self.solver_name == "ipopt")
+                solver, _ = self._solver("dual" if dual else warm)
                 t0 = time.perf_counter()
-                sol = solver(x0=x_try, p=p, lbx=lbx, ubx=ubx, lbg=lbg, ubg=ubg)
+                kw = {"lam_x0": sol["lam_x"], "lam_g0": sol["lam_g"]} if dual else {}
+                sol = solver(x0=x_try, p=p, lbx=lbx, ubx=ubx, lbg=lbg, ubg=ubg, **kw)
                 t_total += time.perf_counter() - t0
                 st = solver.stats()
                 iters += int(st.get("iter_count", 0) or 0)
@@ -1717,10 +1748,11 @@ class ChainNLP:
                 trials.append((pred, new_merit, step))
             pred_red = merit - pred
             act_red = merit - new_merit
-            if not start_feasible or (act_red >= 0.1 * max(pred_red, 0.0)
-                                      and act_red >= -1e-9):
-                restored = not start_feasible
+            if not start_feasible or lazy_start or (act_red >= 0.1 * max(pred_red, 0.0)
+                                                    and act_red >= -1e-9):
+                restored = not start_feasible or lazy_start
                 start_feasible = True
+                lazy_start = False
                 x, P_reg, lb, ub, key = x_try, P_t, lb_t, ub_t, key_t
                 merit = new_merit
                 b0 = b_new
@@ -1767,6 +1799,15 @@ class ChainNLP:
     #: initial proximal weight (mN/rad^2) and merit tolerance (mN) of the sequential loop
     mu0 = 3e3
     tol_merit = 0.05
+    #: a screening solve (one linearisation given by ``fparams``) from a feasible start
+    #: simulates the start too and keeps it if the solve's result is worse; False (effort
+    #: "fast", set by :func:`optimize`) accepts the result without that simulation
+    screen_start_merit = True
+    #: a re-solve after a region re-assignment starts from the previous solution's
+    #: multipliers too (IPOPT warm_start_init_point, mu_init 1e-6).  Measured: serpentine
+    #: 200 segments 110 -> 46 iterations in 3 solves (361 -> 170 ms); 5 paper channels
+    #: 4883 -> 4073 iterations per jsnake plan in all, the same plans and peaks
+    dual_resolve = True
 
     def _true_merit(self, x, P_reg, fpar, partition=None, keep: bool = False) -> float:
         """Objective with the true (not linearised) force of a sequential model (at the
@@ -1893,15 +1934,19 @@ def partition_neighbours(partition, max_len: int) -> list[tuple[int, ...]]:
 
 
 def local_partition_search(nlp: ChainNLP, best: SolveRecord, seen: dict, strategy: str,
-                           max_len: int, fparams=None, rounds: int = 2, progress=None):
+                           max_len: int, fparams=None, rounds: int = 2, progress=None,
+                           max_candidates: int | None = None):
     """First-improvement local search over partitions from ``best``: merge, split and
-    shift moves (:func:`partition_neighbours`), each a warm-started screening solve
-    (one linearisation, ``fparams``).  ``seen`` maps partition -> SolveRecord and is
+    shift moves (:func:`partition_neighbours`, in that order), each a warm-started
+    screening solve (one linearisation, ``fparams``); at most ``max_candidates`` new
+    neighbours per round (None: all).  ``seen`` maps partition -> SolveRecord and is
     updated.  Returns (best record, number of new solves)."""
     n_new = 0
     for rnd in range(max(0, int(rounds))):
         improved = False
         todo = [q for q in partition_neighbours(best.partition, max_len) if q not in seen]
+        if max_candidates is not None:
+            todo = todo[:max(0, int(max_candidates))]
         for i, q in enumerate(todo):
             if q in seen:
                 continue
@@ -2023,13 +2068,26 @@ def verify_plan(problem, bends, *, tol: float = 2e-5) -> dict:
             "violations": viol, "points": fk.points}
 
 
+#: Effort levels of :func:`optimize` (``jsnake plan --effort``): what each changes from
+#: the defaults.  "full" (default) is the search that gives the best plans measured;
+#: "fast" trades force for time (``bench/plan.md``, "Effort"): one warm start (the one
+#: the simulation predicts lower, one segment per cycle), at most ``local_max`` partitions
+#: of the local search, ``max_outer`` linearisations of the refinement, and screening
+#: solves that do not simulate their start (``ChainNLP.screen_start_merit``).
+EFFORTS: dict[str, dict] = {
+    "full": {},
+    "fast": {"second_start": False, "max_outer": 1, "local_max": 4,
+             "screen_start_merit": False},
+}
+
+
 def optimize(problem, search_result=None, mode: str = "fjm", solver: str = "ipopt", *,
              strategy: str | None = None, partitions="dp", max_cycle_segments: int = 4,
              weights: Weights | None = None, force_model: ForceModel | None = None,
              solver_options: dict | None = None, warm_bends=None, simulate: bool = True,
              raise_on_failure: bool = True, progress=None, nlp: ChainNLP | None = None,
              refine_top: int | None = None, local_rounds: int | None = None,
-             max_outer: int | None = None) -> OptimizeResult:
+             max_outer: int | None = None, effort: str = "full") -> OptimizeResult:
     """Optimise bends, cycle partition and FJM order of a plan (module docstring).
 
     Parameters
@@ -2052,6 +2110,8 @@ def optimize(problem, search_result=None, mode: str = "fjm", solver: str = "ipop
         ``max_outer``, else 10).
     local_rounds : rounds of the partition local search after the DP (default 1 in
         2D, 0 in 3D).
+    effort : "full" (default) or "fast" (:data:`EFFORTS`: fewer simulations, plans
+        that may have a higher predicted force; explicit arguments above win).
     weights, force_model, solver_options : see :class:`Weights`, :class:`ForceModel`.
     simulate : run the mechanics simulation of the chosen plan (``predicted``).
     raise_on_failure : raise SolveFailedError (default) or return status "failed".
@@ -2064,6 +2124,9 @@ def optimize(problem, search_result=None, mode: str = "fjm", solver: str = "ipop
     say = progress or (lambda _m: None)
     if mode not in ("fjm", "tdcr"):
         raise BadInputError(f"--mode must be 'fjm' or 'tdcr', not {mode!r}.")
+    if effort not in EFFORTS:
+        raise BadInputError(f"--effort must be one of {', '.join(EFFORTS)}, not {effort!r}.")
+    eff = EFFORTS[effort]
     if warm_bends is None and search_result is not None:
         warm_bends = warm_bends_from_search(problem, search_result)
     if warm_bends is None:
@@ -2074,6 +2137,7 @@ def optimize(problem, search_result=None, mode: str = "fjm", solver: str = "ipop
         nlp = ChainNLP(problem, n, mode=mode, solver=solver, solver_options=solver_options,
                        force_model=force_model, weights=weights, near_bends=warm_bends)
     nlp.force_model.reset()       # the same answer as in a fresh process
+    nlp.screen_start_merit = bool(eff.get("screen_start_merit", True))
     warm_source = "search" if search_result is not None else "given"
     fm0 = nlp.force_model
     other_start = None
@@ -2130,7 +2194,8 @@ def optimize(problem, search_result=None, mode: str = "fjm", solver: str = "ipop
     if refine_top is None:
         refine_top = getattr(fm, "refine_top", 2)
     if max_outer is None:
-        max_outer = getattr(fm, "max_outer", 10)
+        max_outer = eff.get("max_outer", getattr(fm, "max_outer", 10))
+    local_max = eff.get("local_max")
     if local_rounds is None:      # 3D solves cost ~10x more and use the stand-in model
         local_rounds = 1 if problem.dim == 2 else 0
 
@@ -2161,7 +2226,8 @@ def optimize(problem, search_result=None, mode: str = "fjm", solver: str = "ipop
         if best is not None and rounds > 0 and partitions == "dp":
             seen = {r.partition: r for r in mine}
             best, n_ls = local_partition_search(nlp, best, seen, first, kmax, fpar0,
-                                                rounds=rounds, progress=progress)
+                                                rounds=rounds, progress=progress,
+                                                max_candidates=local_max)
             records.extend(r for r in seen.values() if r not in records)
             screened = sorted([r for r in seen.values() if r.success], key=lambda r: r.total)
             say(f"local search over partitions: {n_ls} more candidates, best "
@@ -2185,7 +2251,8 @@ def optimize(problem, search_result=None, mode: str = "fjm", solver: str = "ipop
         return best, refined
 
     best, refined = explore(warm_bends, warm_source, local_rounds)
-    if other_start is not None and getattr(fm, "second_start", False):
+    if other_start is not None and getattr(fm, "second_start", False) \
+            and eff.get("second_start", True):
         r2 = getattr(fm, "second_local_rounds", None)
         best2, refined2 = explore(other_start[1], other_start[0],
                                   local_rounds if r2 is None else r2)
@@ -2209,6 +2276,7 @@ def optimize(problem, search_result=None, mode: str = "fjm", solver: str = "ipop
         "candidates": [r.summary() for r in records],
         "model_agreement": _agreement_summary(records),
         "warm_start": warm_source,
+        "effort": effort,
     }
     if hasattr(fm, "stats"):
         solver_info["force_model_stats"] = dict(fm.stats)
@@ -2609,11 +2677,14 @@ def choose_by_simulation(problem, result: OptimizeResult, strategies=None, *,
         finalists.append(best_ns)
     tables = {}
     _, part, nb, th, g, _s, _c = best
+    # the other FJM orders are simulated with the body rectangles (lambda_FTL): the
+    # winner's prediction is then the plan's own (measured 55 vs 48 ms per simulation,
+    # and the winner needs no second run; every paper channel's winner is ES2..ES4)
     for fin, _src, _row in finalists:
         for s_ in strategies[1:] if fjm else []:
             prefetch(problem, fin[3], fin[4], cycles_from_bends(fin[2], fin[1], problem.dim,
                                                                 strategy_order(s_, nf)),
-                     mode="fjm", strategy=s_, record_rects=False)
+                     mode="fjm", strategy=s_, record_rects=True)
     if companion:
         if fjm:
             prefetch(problem, th, g, _c, mode="tdcr")
@@ -2633,7 +2704,7 @@ def choose_by_simulation(problem, result: OptimizeResult, strategies=None, *,
             cycles = cycles_from_bends(nb, part, problem.dim, order)
             t0 = time.perf_counter()
             pred = predict(problem, th, g, cycles, mode="fjm", strategy=s_,
-                           record_rects=False)
+                           record_rects=True)
             sc, peak, mean, _dur = score(pred, part)
             table.append({"strategy": s_, "peak_mN": peak, "mean_mN": mean,
                           "time_s": time.perf_counter() - t0})

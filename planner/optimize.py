@@ -83,13 +83,12 @@ Formulation
   (``planner.mechanics.simulate``): exact enumeration of 4 orders, cheaper and
   simpler than a mixed-integer solve (the notes measured bonmin's B-BB slower than
   enumerating the 4 NLPs, its other algorithms infeasible on this nonconvex class).
-  **Sampled competitors** (2D): :data:`EXPLORE_SAMPLES` seeded random feasible plans
-  (:func:`explore_candidates`, :mod:`planner.sampling`) compete in the same choice:
-  the simulated peak is rugged and its low basins lie beyond the trust region's
-  reach (``jsnake bench plan-study``, bench/plan_study.md: on S-Sharp 17 % of random
-  feasible plans beat 0.5 x the naive peak; the refined NLP plan reached 0.65 x).
-  They do not depend on the NLP, so :func:`prefetch_reference` queues their
-  simulations beside it.
+  **Sampled competitors** (2D, off by default: :data:`EXPLORE_SAMPLES` says why):
+  seeded random feasible plans (:func:`explore_candidates`, :mod:`planner.sampling`)
+  can compete in the same choice, for a model whose simulated peak has low basins
+  beyond the trust region's reach (``jsnake bench plan-study`` measures it).  They do
+  not depend on the NLP, so :func:`prefetch_reference` queues their simulations
+  beside it.
 * A failed solve raises :class:`~planner.errors.SolveFailedError` carrying the
   solver status, the violated constraints and the last iterate; there is no
   silent fallback.
@@ -2747,14 +2746,17 @@ def choose_by_simulation(problem, result: OptimizeResult, strategies=None, *,
 #: Backwards-compatible name.
 choose_strategy = choose_by_simulation
 
-#: seeded random feasible plans that compete in :func:`choose_by_simulation` (2D): the
-#: simulated peak is rugged and its low basins lie beyond the NLP's trust-region reach
-#: (``jsnake bench plan-study``, bench/plan_study.md: on S-Sharp 17 % of random feasible
-#: plans beat 0.5 x the naive peak, the refined NLP plan reached 0.65 x); 16 draws find
-#: one with probability ~95 % at that rate (measured with planner.sampling: seeds 0-5
-#: each drew 1-3 such plans of 16).  Cost: the draws (0.1-0.6 s CPU on the paper
-#: channels) and one simulation each (in the SimPool's workers when one is active).
-EXPLORE_SAMPLES = 16
+#: seeded random feasible plans that compete in :func:`choose_by_simulation` (2D; 0 = off,
+#: the default).  Why the hook exists: under the M3 parameters the simulated peak was so
+#: rugged that the NLP's refined S-Sharp plan reached 0.65 x the naive peak while 17 % of
+#: random feasible plans beat 0.5 x (``jsnake bench plan-study`` at commit e9f4302); 16
+#: sampled competitors then gave 0.26 x (706.4 -> 280.9 mN).  Why it is off: under the
+#: M3.1 refit (params 10e414b) the NLP's plans win on every paper channel with or without
+#: them (s_sharp 214.4, c_gentle 130.8, spiral_sharp 268.9, s_gentle 51.7, c_sharp 460.9
+#: mN: identical; bench/plan_study.md: the NLP plan is within 3 % of the best of 935
+#: simulated plans), at 1.0-1.7 s more CPU per plan.  Re-measure with ``jsnake bench
+#: plan-study`` after a model change; ``explore=N`` turns it on per call.
+EXPLORE_SAMPLES = 0
 EXPLORE_SEED = 0
 
 

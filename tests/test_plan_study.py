@@ -176,29 +176,34 @@ def test_sampled_competitors_never_make_the_choice_worse(s_sharp):
         assert len(out.solver["strategies"]) == 4
 
 
-def test_regression_s_gentle_sampled_es1_winner_hid_the_nlp_es2_plan_148_vs_184_mN():
-    """Bug (first version of the sampled competitors): on s_gentle a sampled plan won
-    the ES1 round (its peak 184.2 mN) and only its FJM orders were enumerated, so the
-    NLP plan, best with ES2 (148.9 mN), was lost.  Now the best non-sampled candidate's
-    orders are enumerated too and the lower score wins."""
+def test_regression_sampled_es1_winner_hid_the_nlp_es2_plan_s_gentle_148_vs_184_mN():
+    """Bug (first version of the sampled competitors, M3 parameters): on s_gentle a
+    sampled plan won the ES1 round (184.2 mN) and only its FJM orders were enumerated,
+    so the NLP plan, best with ES2 (148.9 mN), was lost.  Now, whenever a sampled plan
+    wins the ES1 round, the best non-sampled candidate's orders are enumerated too and
+    the chosen plan scores no worse than any of the 8 (the numbers moved with the M3.1
+    refit; the situation -- a sampled ES1 winner -- still arises here)."""
     prob = load_problem(ROOT / "problems" / "s_gentle.toml")
     res = opt.optimize(prob, simulate=False)
-    out = opt.choose_by_simulation(prob, res)
+    out = opt.choose_by_simulation(prob, res, explore=16)
     scored = [c for c in out.solver["shortlist"] if "score" in c]
     es1_winner = min(scored, key=lambda c: c["score"])
     assert es1_winner["source"] == "sampled"          # the situation of the bug
+    nlp_row = min((c for c in scored if c["source"] != "sampled"), key=lambda c: c["score"])
     runner = out.solver["strategies_runner_up"]
     assert len(runner) == len(out.solver["strategies"]) == 4
+    if out.solver["chosen_source"] == "sampled":
+        tables = ((out.solver["strategies"], out.partition), (runner, nlp_row["partition"]))
+    else:
+        tables = ((out.solver["strategies"], out.partition), (runner, es1_winner["partition"]))
     w = opt.Weights()
     final = _score(prob, out)
-    for table, part in ((out.solver["strategies"], out.partition),
-                        (runner, es1_winner["partition"])):
+    for table, part in tables:
         dur = opt.estimate_duration(prob.robot, part)
         for row in table:
             assert final <= w.peak * row["peak_mN"] + w.mean * row["mean_mN"] \
                 + w.time * dur + 1e-9
-    assert out.solver["chosen_source"] == "nlp"
-    assert out.predicted.metrics["peak_wall_force_n"] * 1e3 < min(r["peak_mN"] for r in runner)
+    assert not opt.verify_plan(prob, out.signed_bends)["violations"]
 
 
 def test_random_partition_unranks_all_partitions_order():

@@ -42,6 +42,9 @@ ROOT = Path(__file__).resolve().parents[2]
 _LAST: dict = {}
 
 STRATEGIES = ("ES1", "ES2", "ES3", "ES4")
+#: sampled competitors of the second optimiser row when planner.optimize.EXPLORE_SAMPLES
+#: is 0 (off)
+STUDY_EXPLORE = 16
 
 
 # ----------------------------------------------------------------------------- plans
@@ -422,6 +425,7 @@ def run(args, progress) -> str:
     import tempfile
 
     from .. import optimize as opt
+    from ..mechanics import load_params
     from ..problem import load_problem
 
     quick = bool(getattr(args, "quick", False))
@@ -460,9 +464,10 @@ def run(args, progress) -> str:
         return judge(sp), sb, cyc, wall_s
 
     nlp_only, nlp_sb, nlp_cycles, _ = run_plan(0)
-    chosen, chosen_sb, chosen_cycles, plan_wall = run_plan(opt.EXPLORE_SAMPLES)
+    n_explore = opt.EXPLORE_SAMPLES or STUDY_EXPLORE
+    chosen, chosen_sb, chosen_cycles, plan_wall = run_plan(n_explore)
     for lab, e in (("NLP only (EXPLORE_SAMPLES = 0)", nlp_only),
-                   (f"with {opt.EXPLORE_SAMPLES} sampled competitors", chosen)):
+                   (f"with {n_explore} sampled competitors", chosen)):
         if e is not None:
             progress(f"plan-study: optimised plan, {lab}: {e.peak_n * 1e3:.1f} mN")
 
@@ -512,6 +517,10 @@ def run(args, progress) -> str:
             if e.check.get("ok"):
                 vals.append(e.peak_n * 1e3)
         robust[amp] = vals
+    perturbed_best = overall
+    # the perturbations may have found a lower peak: the best of everything simulated
+    overall = min([e for e in judge.memo.values() if e.status in ("ok", "unconverged")],
+                  key=lambda e: e.peak_n)
     best_diag = mechanics_diag(problem, overall.plan)
 
     # where the peaks are
@@ -535,19 +544,31 @@ def run(args, progress) -> str:
          f"{' (--quick: numbers not for quoting)' if quick else ''}; problem "
          f"`{ppath.relative_to(ROOT) if ppath.is_relative_to(ROOT) else ppath}`, "
          f"sampler seed {seed}, {n_samples} samples; 2-core shared machine.", "",
-         "Question (issue 5): the optimised S-Sharp plan's predicted peak wall force is about "
-         "0.65 x the naive plan's; the target is 0.5 x.  Is the target reachable under the "
-         "current mechanics model, i.e. does a feasible plan exist whose simulated peak is at "
-         "most half the naive plan's?  Method: module docstring of "
+         "Question (issue 5): the target is an optimised S-Sharp plan whose predicted "
+         "peak wall force is at most half the naive plan's.  Is it reachable under the "
+         "current mechanics model (parameters "
+         f"{load_params().version}), and how close does the optimiser get to the best "
+         "feasible plan that can be found?  Method: module docstring of "
          "`planner/benchmarks/plan_study.py`.  Feasible = `planner.optimize.verify_plan` "
          "passes (bends within the limit, every segment inside the channel by the margin, "
          "tip within the goal tolerance) and the tip is within the NLP's own bound "
          f"({opt.TIP_FRACTION:g} x tolerance); one bend per cycle; cycles of at most 4 "
          "slots; FJM strategy ES1..ES4.  Judge: `planner.mechanics.simulate` (FJM mode), "
-         "the full simulation `jsnake plan` uses for its discrete choices.  The finding "
-         "(the optimiser's NLP candidates miss a basin that random feasible plans reach) "
-         "led to the sampled competitors of `planner.optimize.choose_by_simulation` "
-         "(`explore_candidates`, `planner/sampling.py`); both optimiser rows are listed.",
+         "the full simulation `jsnake plan` uses for its discrete choices.", "",
+         "History: under the M3 parameters (1.20261214-be52d488, commit e9f4302) the "
+         "NLP-only plan was 706.4 mN = 0.65 x the naive 1082.3 mN, 17 % of 298 random "
+         "feasible plans beat 0.5 x and the best found was 133.1 mN (0.12 x); that led to "
+         "the sampled competitors of `planner.optimize.choose_by_simulation` "
+         "(`explore_candidates`, `planner/sampling.py`: 706.4 -> 280.9 mN).  Under the "
+         "M3.1 refit they no longer win anywhere, so `EXPLORE_SAMPLES` is 0 (off); both "
+         "optimiser rows below are measured.", "",
+         f"**Conclusion (this run):** best feasible plan found {overall.peak_n * 1e3:.1f} "
+         f"mN = {overall.peak_n / naive.peak_n:.2f} x naive; optimised (NLP only) "
+         + (f"{nlp_only.peak_n * 1e3:.1f} mN = {nlp_only.peak_n / naive.peak_n:.2f} x "
+            f"naive, {100 * (nlp_only.peak_n / overall.peak_n - 1):.0f} % above the best "
+            "found" if nlp_only else "n/a")
+         + f"; target 0.5 x = {0.5 * naive.peak_n * 1e3:.1f} mN "
+         + ("met." if nlp_only and nlp_only.peak_n <= 0.5 * naive.peak_n else "not met."),
          "",
          "## Result", "",
          "| plan | peak mN | / naive | mean mN | partition | cycle bends (deg, + = left) "
@@ -562,8 +583,8 @@ def run(args, progress) -> str:
     if nlp_only:
         row("optimised, NLP candidates only (`EXPLORE_SAMPLES = 0`)", nlp_only)
     if chosen:
-        row(f"optimised (`jsnake plan`, with {opt.EXPLORE_SAMPLES} sampled competitors)",
-            chosen)
+        row(f"optimised (`jsnake plan` with EXPLORE_SAMPLES = {n_explore} sampled "
+            "competitors)", chosen)
     row("best random sample", ranked[0])
     row("best found (samples + local search)", overall)
     L += ["", f"Target 0.5 x naive = {0.5 * nv:.1f} mN.", ""]
@@ -601,9 +622,11 @@ def run(args, progress) -> str:
                  f"{list(e.plan.partition)} | {_deg(e.plan.cycle_bends)} | {e.plan.strategy} | "
                  f"{e.check['min_clearance_m'] * 1e3:.2f} | {e.check['tip_error_m'] * 1e3:.2f} |")
     L += ["", "## Robustness of the best plan found", "",
-          "Its cycle bends perturbed uniformly by up to +-a (independently per cycle; "
+          f"The best plan after the local searches ({perturbed_best.peak_n * 1e3:.1f} mN): "
+          "its cycle bends perturbed uniformly by up to +-a (independently per cycle; "
           "partition and strategy kept; feasible perturbations only), simulated peak (mN).  "
-          f"The best plan's simulation: status {best_diag['status']}, "
+          "The best plan found (perturbations included) has simulation status "
+          f"{best_diag['status']}, "
           f"{best_diag['unconverged_states']} unconverged states, "
           f"{best_diag['servo_unconverged']} servo runs at their iteration limit.", "",
           "| a (deg) | plans | min | median | max | below the target |",

@@ -176,3 +176,16 @@ def test_effort_is_recorded_in_the_plan_file(tmp_path, capsys):
               "--effort", "slow"])
     assert exc.value.code == 2 and not bad.exists()
     assert "--effort" in capsys.readouterr().err
+
+
+def test_effort_choices_are_the_optimisers_efforts():
+    # the CLI lists the efforts literally (importing planner.optimize would load CasADi
+    # on every command); they must stay the keys of planner.optimize.EFFORTS
+    from planner import optimize as O
+    from planner.cli import build_parser
+
+    parser = build_parser()
+    sub = next(a for a in parser._actions if a.dest == "command")
+    plan = sub.choices["plan"]
+    effort = next(a for a in plan._actions if a.dest == "effort")
+    assert sorted(effort.choices) == sorted(O.EFFORTS)

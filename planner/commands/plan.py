@@ -163,12 +163,13 @@ def _optimize_arguments(p) -> None:
     p.add_argument("--partitions", choices=["dp", "single", "exhaustive"], default="dp",
                    help="cycle partitions tried: DP candidates (default), one segment per "
                         "cycle, or every composition (slow; for measurement)")
-    p.add_argument("--effort", choices=["full", "fast"], default="full",
+    # the keys of planner.optimize.EFFORTS (not imported here: it loads CasADi)
+    p.add_argument("--effort", choices=["fast", "full"], default="full",
                    help="optimiser effort: full (default: the search that gave the lowest "
                         "predicted forces measured) or fast (one warm start, a shorter "
                         "partition search, one refinement step, no sampled competitors: "
-                        "about a third of the time for plans whose predicted peak may be "
-                        "higher, measured in bench/plan.md 'Effort'); recorded in "
+                        "less time for plans whose predicted peak may be higher; the trade "
+                        "is measured in bench/plan.md, table 'Effort'); recorded in "
                         "solver.optimize.effort")
     p.add_argument("--on-optimize-failure", choices=["search-path", "fail"],
                    default="search-path",

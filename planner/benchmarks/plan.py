@@ -462,9 +462,11 @@ def run(args, progress) -> str:
     L += ["", "## Effort (`jsnake plan --effort full|fast`)", "",
           "The default (full) against the fast budget (`planner.optimize.EFFORTS`: one warm "
           f"start, at most {O.EFFORTS['fast']['local_max']} local-search partitions, one "
-          "refinement step, screening solves without the start's simulation, "
-          f"{O.EFFORTS['fast']['explore']} sampled competitors instead of "
-          f"{O.EXPLORE_SAMPLES}), per 2D problem: the chosen plan's simulated "
+          "refinement step, screening solves without the start's simulation"
+          + ("" if O.EFFORTS['fast']['explore'] == O.EXPLORE_SAMPLES else
+             f", {O.EFFORTS['fast']['explore']} sampled competitors instead of "
+             f"{O.EXPLORE_SAMPLES}")
+          + "), per 2D problem: the chosen plan's simulated "
           "peak after the discrete choices and the CPU time of `optimize` (s, in-process, "
           "from an empty simulation memo).  c_sharp and s_gentle are evaluation-only: the "
           "fast budget was chosen on c_gentle, s_sharp and spiral_sharp.", "",

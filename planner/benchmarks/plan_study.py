@@ -115,36 +115,6 @@ def _prefix_clearance(problem, signed_batch, upto: int, start: int = 0) -> np.nd
     return clr.reshape(B, upto - start).min(axis=1)
 
 
-def random_partition(rng, n: int, max_len: int) -> tuple:
-    """A composition of n with parts <= max_len: half the draws uniform over all
-    compositions, half with a new cycle at each slot with probability 0.6 (more short
-    cycles: more independent bends)."""
-    from .. import optimize as opt
-    if rng.random() < 0.5:
-        comps = _compositions(n, max_len)
-        return comps[int(rng.integers(len(comps)))]
-    parts, k = [], 1
-    for _ in range(n - 1):
-        if k < max_len and rng.random() >= 0.6:
-            k += 1
-        else:
-            parts.append(k)
-            k = 1
-    parts.append(k)
-    del opt
-    return tuple(parts)
-
-
-_COMPS: dict = {}
-
-
-def _compositions(n: int, max_len: int) -> list:
-    from .. import optimize as opt
-    if (n, max_len) not in _COMPS:
-        _COMPS[(n, max_len)] = [tuple(p) for p in opt.all_partitions(n, max_len)]
-    return _COMPS[(n, max_len)]
-
-
 def sample_plan(problem, rng, *, max_len: int = 4, grid_deg: float = 0.5,
                 tries: int = 200) -> tuple:
     """A seeded random feasible plan (see the module docstring, item 2).
@@ -157,6 +127,7 @@ def sample_plan(problem, rng, *, max_len: int = 4, grid_deg: float = 0.5,
     NLP's bound.  Returns ``(StudyPlan, draws)`` (draws = chains built until one was
     accepted), or ``(None, tries)`` when no draw was accepted."""
     from .. import optimize as opt
+    from .. import sampling
     n = problem.robot.segment_count
     lim = problem.bend_limit
     grid = np.radians(np.arange(-math.degrees(lim), math.degrees(lim) + 1e-9, grid_deg))
@@ -165,7 +136,7 @@ def sample_plan(problem, rng, *, max_len: int = 4, grid_deg: float = 0.5,
     goal = np.asarray(problem.goal.position, float)
     tip_max = opt.TIP_FRACTION * problem.goal.tolerance
     for t in range(1, tries + 1):
-        part = random_partition(rng, n, max_len)
+        part = sampling.random_partition(rng, n, max_len)
         bends = np.zeros(n)
         cyc = []
         j = 0

@@ -424,3 +424,46 @@ def test_force_table_vectorised_equals_the_loop():
         kinds.update("none" if v is None else "zero" if v == 0 else "force"
                      for row in loop.values() for v in row.values())
     assert kinds == {"none", "zero", "force"}
+
+
+def test_joint_stiffness_memo_follows_every_fjm_change():
+    """FtlSimulator._joint_stiffness (fast path: memoised per FJM state, rail-tip
+    quotients by np.divide) gives the reference path's parameter slices exactly after
+    each change the cycle makes: ell, an FJM jammed / released / riding, its depth, a new
+    rest array (as _jam assigns one) -- and the memo is really used between changes."""
+    import dataclasses
+
+    from planner.mechanics import cycles_from_path
+    from planner.mechanics.ftl import FtlSimulator
+    params = dataclasses.replace(load_params(), fjm_channel_play=0.003)
+    rng = np.random.default_rng(4)
+    sb = rng.uniform(-0.2, 0.2, 12)
+    env = reference_env(SPEC, sb)
+    fast = FtlSimulator(SPEC, env, sb, cycles_from_path(sb), "fjm", params, reference=False)
+    ref = FtlSimulator(SPEC, env, sb, cycles_from_path(sb), "fjm", params, reference=True)
+    hits = 0
+    for _ in range(120):
+        change = int(rng.integers(0, 5))
+        i = int(rng.integers(0, 4))
+        ell = float(np.round(rng.uniform(0, 12), 2))
+        depth = float(rng.integers(0, 13))
+        rest = rng.uniform(-0.3, 0.3, fast.n_path + 1)
+        for sim in (fast, ref):
+            f = sim.fjms[i]
+            if change == 0:
+                sim.ell = ell
+            elif change == 1:
+                f.jammed = not f.jammed
+            elif change == 2:
+                (sim.riding.discard if f.index in sim.riding else sim.riding.add)(f.index)
+            elif change == 3:
+                f.depth = depth
+            elif change == 4:
+                f.rest = rest.copy()            # a new array, as _jam assigns
+        mj, _frac, u = fast._joint_world()
+        first = fast._joint_stiffness(mj, u)
+        again = fast._joint_stiffness(mj, u)
+        hits += all(a is b for a, b in zip(first, again, strict=True))
+        for a, b in zip(ref._joint_stiffness(mj, ref._joint_world()[2]), first, strict=True):
+            np.testing.assert_array_equal(b, a)
+    assert hits == 120

@@ -2074,8 +2074,7 @@ def verify_plan(problem, bends, *, tol: float = 2e-5) -> dict:
 #: of the local search, ``max_outer`` linearisations of the refinement, screening
 #: solves that do not simulate their start (``ChainNLP.screen_start_merit``), and
 #: ``explore`` sampled competitors in :func:`choose_by_simulation` (``jsnake plan``
-#: passes it; measured with mechanics M3.1 on c_gentle, s_sharp, spiral_sharp: the same
-#: fast plans with 0 as with 4 samples, 0.4-0.6 s less CPU).
+#: passes it; 0, as full's default :data:`EXPLORE_SAMPLES` since M3.1).
 EXPLORE_FAST = 0
 EFFORTS: dict[str, dict] = {
     "full": {},
@@ -2685,8 +2684,17 @@ def choose_by_simulation(problem, result: OptimizeResult, strategies=None, *,
             best_row = short[-1]
         if source != "sampled" and (best_ns is None or sc < best_ns[0][0] - 1e-9):
             best_ns = ((sc, part, nb, th, g, s0, cycles), source, short[-1])
-    if best is None:          # every competitor failed the check (optimize() checked its own)
-        return result
+    if best is None:
+        # no competitor passed the check with a converged simulation (optimize() checked
+        # its own plan, so only unconverged predictions get here): keep the verified NLP
+        # plan, and say so with the shortlist (its own prediction then reports the status)
+        solver = dict(result.solver)
+        solver["shortlist"] = short
+        solver["discrete_choice"] = ("skipped: no candidate's simulation converged; the "
+                                     "plan is the optimiser's own")
+        if progress:
+            progress("discrete choices skipped: no candidate's simulation converged")
+        return dataclasses.replace(result, solver=solver)
     # the FJM order can reorder the ES1 ranking: when a sampled plan (explore_candidates)
     # wins it, the best NLP / reference candidate gets ES1..ES4 too, so the sampled
     # competitors never make the choice worse than it is without them (measured: s_gentle

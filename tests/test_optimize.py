@@ -530,3 +530,25 @@ def test_sampled_competitors_keep_the_users_cycle_limit():
     out1 = O.choose_by_simulation(prob, single, strategies=["ES1"], explore=8)
     assert not [r for r in out1.solver["shortlist"] if r["source"] == "sampled"]
     assert set(out1.partition) == {1}
+
+
+def test_unconverged_predictions_never_win_the_discrete_choice(monkeypatch):
+    # Every candidate's simulation reported "unconverged" (fault injected into the real
+    # predictions): none may be chosen; the verified NLP plan comes back unchanged, with
+    # the shortlist saying why (review, session 3: a rejected plan must never be returned
+    # as the winner, and the reason must not be dropped).
+    prob = problem("c_gentle")
+    res = O.optimize(prob, simulate=False, effort="fast")
+    real = O.predict
+
+    def unconverged(*a, **k):
+        pred = real(*a, **k)
+        return None if pred is None else dataclasses.replace(pred, status="unconverged")
+
+    monkeypatch.setattr(O, "predict", unconverged)
+    out = O.choose_by_simulation(prob, res, strategies=["ES1"], explore=0)
+    assert out.partition == res.partition
+    np.testing.assert_array_equal(out.signed_bends, res.signed_bends)
+    assert "no candidate's simulation converged" in out.solver["discrete_choice"]
+    assert out.solver["shortlist"]
+    assert all(r.get("rejected") == ["prediction unconverged"] for r in out.solver["shortlist"])

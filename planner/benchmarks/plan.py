@@ -134,7 +134,8 @@ def _plans(progress, repeats):
         sim_t = time.perf_counter() - t0
         sched = S.compile_schedule(prob, res.bends, res.directions, res.cycles)
         dur = S.schedule_duration(sched, prob.robot)
-        nlp_sim = [c for c in res.solver.get("shortlist", []) if c.get("source") == "nlp"]
+        nlp_sim = [c for c in res.solver.get("shortlist", [])
+                   if c.get("source") == "nlp" and "score" in c]      # not the rejected
         nlp_best = min(nlp_sim, key=lambda c: c["score"]) if nlp_sim else None
         rows.append({"name": prob.name, "dim": prob.dim, "naive": _peak_mean(naive_pred),
                      "nlp_sim": (nlp_best["peak_mN"], nlp_best["mean_mN"]) if nlp_best
@@ -504,8 +505,10 @@ def run(args, progress) -> str:
           "|---|---|---|---|---|"]
     for r in plans:
         if r["strategies"]:
-            cells = {s["strategy"]: s["peak_mN"] for s in r["strategies"]}
-            L.append(f"| {r['name']} | " + " | ".join(_fmt(cells.get(f'ES{k}'), 1)
+            cells = {s["strategy"]: (_fmt(s["peak_mN"], 1)
+                                     + (f" ({s['rejected']})" if s.get("rejected") else ""))
+                     for s in r["strategies"]}
+            L.append(f"| {r['name']} | " + " | ".join(cells.get(f"ES{k}", _fmt(None, 1))
                                                       for k in range(1, 5)) + " |")
     L += ["", "## Solve time against path length", "",
           "Serpentine 20 mm channel traced by an n-segment chain (0, 0, +10 x 4, 0, 0, "

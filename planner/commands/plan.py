@@ -167,8 +167,8 @@ def _optimize_arguments(p) -> None:
     p.add_argument("--effort", choices=["fast", "full"], default="full",
                    help="optimiser effort: full (default: the search that gave the lowest "
                         "predicted forces measured) or fast (one warm start, a shorter "
-                        "partition search, one refinement step, no sampled competitors: "
-                        "less time for plans whose predicted peak may be higher; the trade "
+                        "partition search, one refinement step: less time for plans whose "
+                        "predicted peak may be higher; the trade "
                         "is measured in bench/plan.md, table 'Effort'); recorded in "
                         "solver.optimize.effort")
     p.add_argument("--on-optimize-failure", choices=["search-path", "fail"],

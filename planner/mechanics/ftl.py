@@ -216,20 +216,13 @@ class FtlSimulator:
         self._jw = (self.ell, (mj, frac, u))
         return mj, frac, u
 
-    def _fjm_terms(self, u):
-        """:meth:`_fjm_terms_loop` (the definition; the reference path uses it) computed
-        for all FJMs at once (:meth:`_fjm_terms_vec`, the fast path: the same products
-        and sums in the same order; speed, issue 4)."""
-        if self.reference:
-            return self._fjm_terms_loop(u)
-        return self._fjm_terms_vec(np.asarray(u, float))
-
     def _joint_stiffness(self, mj, u):
         """Per-joint stiffness parameters of the chain for the deployed joints u (mj,)
         slots: ``(K, Q, Kt, Qt, dbt)``, each (N,) (N m/rad, rad, N m/rad, rad, rad; K = 1
         and the rest 0 beyond the deployed joints): body plus full-span FJMs, their
         stiffness-weighted rest angle, and the rail tips with their weighted rest and
-        dead band (from :meth:`_fjm_terms`).
+        dead band (from :meth:`_fjm_terms_loop` on the reference path, else
+        :meth:`_fjm_terms_vec`: the same products and sums in the same order).
 
         Fast path: the same FJM state as the last call (the servo's re-solves, slack
         after jam, steer after advance) returns the same (read-only) arrays; the rest
@@ -251,7 +244,7 @@ class FtlSimulator:
         return memo[2]
 
     def _stiffness_from(self, mj, Kf, KQ, Kt, KQt, KDt):
-        """:meth:`_joint_stiffness` from the FJM terms of :meth:`_fjm_terms`."""
+        """:meth:`_joint_stiffness` from the FJM terms (:meth:`_fjm_terms_loop` / `_vec`)."""
         n = self.N
         K = np.ones(n)
         K[:mj] = self.params.k_body + Kf

@@ -139,6 +139,8 @@ def compare(scenario: Scenario, tables: dict) -> list[dict]:
     for cp, phases in scenario.cells.items():
         for ph, cols in phases.items():
             for col, cell in cols.items():
+                if col not in tables:          # e.g. the tendon-only grid's Tendon column
+                    continue
                 v = tables[col].get(cp, {}).get(ph)
                 model = None if v is None else float(units.n_to_mn(v))
                 row = {"scenario": scenario.name, "checkpoint": cp, "phase": ph,
@@ -806,9 +808,7 @@ def tendon_grid_study(params, scenarios, grid=None, progress=None) -> list[dict]
                                        jammed_lock_fraction=lock)
                 rows = []
                 for sc in scs:
-                    t = model_tables(p, sc, columns=("Tendon",))["Tendon"]
-                    tab = {c: t for c in COLUMNS}
-                    rows += [r for r in compare(sc, tab) if r["column"] == "Tendon"]
+                    rows += compare(sc, model_tables(p, sc, columns=("Tendon",)))
                 out.append({"bottom_ring": sb, "clearance": cl, "lock_fraction": lock,
                             "rows": rows, "counts": _count(rows)})
         if progress:

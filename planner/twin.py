@@ -196,8 +196,9 @@ class TwinSettings:
         body's load, and its deployment jumped the held tendon's stretch by 0.18 mm.
     nose_corner : corner radius of the head's front, as a fraction of the body radius
         (0.05-0.99).  0.6 (4.5 mm): the quasi-static model's rings only push a body
-        sample sideways (no axial face), and with the fitted 8.5 mm rig clearance the
-        rings protrude 8.5 mm from the pathway walls; the former 0.2 (1.5 mm) let the
+        sample sideways (no axial face), and with the fitted rig clearance
+        (`paper_rig_clearance`, 8.5 mm when this was set) the rings protrude that far from
+        the pathway walls; the former 0.2 (1.5 mm) let the
         head's flat front catch the middle ring's lip on C-Gentle (docs/twin.md).
     ring_funnel_angle : rad, half-angle at which a ring narrower than its pathway (the
         paper rig: walls widened by the fitted ``paper_rig_clearance``) opens from its
@@ -920,17 +921,12 @@ class TwinSim:
         ``sp`` the C1 positive part (1e-3 rad), exactly the quasi-static model's term
         (planner.mechanics.chain, docs/mechanics.md "rail tip play").  Applied to both
         hinges of a joint (theta = a + b: virtual work tau d theta)."""
+        from .mechanics.chain import smooth_pos as sp
+        from .mechanics.chain import smooth_pos_d as spd
         x = np.asarray(q, float) - self.Qt
         eps = 1e-3
-
-        def sp(g):
-            return np.where(g <= 0, 0.0, np.where(g < eps, g * g / (2 * eps), g - eps / 2))
-
-        def spd(g):
-            return np.where(g <= 0, 0.0, np.where(g < eps, g / eps, 1.0))
-
         gp, gm = x - self.Dt, -x - self.Dt
-        return -self.Kt * (sp(gp) * spd(gp) - sp(gm) * spd(gm))
+        return -self.Kt * (sp(gp, eps) * spd(gp, eps) - sp(gm, eps) * spd(gm, eps))
 
     def _friction_into(self, out: np.ndarray) -> None:
         """Add the generalised forces of the FJM channel friction to ``out`` (nv,)."""

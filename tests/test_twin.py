@@ -108,6 +108,7 @@ def test_rings_narrow_the_pathway_with_a_funnel_and_no_end_face(c_gentle):
         # the funnel opens back to the pathway wall (lateral offsets from the ring axis
         # line: the middle ring sits on the arc, so allow the arc's sagitta)
         assert lat.max() == pytest.approx(cp.inner_radius + extra, abs=3e-3), cp.name
+        assert lat.max() > cp.inner_radius + 0.5 * extra, cp.name   # it does open
         for g in range(m.ngeom):
             name = mujoco.mj_id2name(m, mujoco.mjtObj.mjOBJ_GEOM, g) or ""
             if name.startswith("w"):

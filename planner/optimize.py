@@ -44,20 +44,17 @@ Formulation
   per cycle, 0.5 deg) with a proximal term and a trust region on every bend, and
   :meth:`ChainNLP.solve` re-linearises at each accepted step; a step is accepted only
   if the *simulated* merit decreases.  The geometry stays exact CasADi.  Measured
-  (``jsnake bench plan``, "Force-model agreement", mechanics model M3 as refitted):
-  for 0.5 deg steps the linearisation is within x1.25 of the simulation on c_gentle,
-  c_sharp, s_sharp and spiral_sharp (0.81-1.01) but not everywhere on s_gentle
-  (0.12-1.19: its simulated peak is non-smooth there), and at 1-3 deg a step can
-  press the body into a ring and the simulated force jumps up to 25x (the trust
-  region rejects such steps); the CasADi force core (:class:`MechanicsForceModel`,
-  ``--force-model core``: one equilibrium per stage with every FJM jammed at the
-  planned bends) predicts a median 0-116 % of the simulated peak (0-538 % point to
-  point) and ranks the partitions with Spearman 0.00-0.87, because the simulated
-  force is carried by states it does not model (advance sub-steps along the
-  interpolated rails, the steer's under-bend, the extension friction).  Cost: per
-  linearisation one base run and one partial run per cycle; 55-76 full simulations
-  (~0.05-0.1 s each for 12 slots) and 10-88 partial ones per optimisation
-  (``bench/plan.md``, after ``min_trust`` / ``min_rel_gain``).
+  (``jsnake bench plan``, bench/plan.md "Force-model agreement": the linearisation
+  against the simulation at 0.5 / 1 / 3 deg steps): small steps are predicted well
+  where the simulated peak is smooth, and a larger step can press the body into a ring
+  so that the simulated force jumps (the trust region rejects such steps).  The CasADi
+  force core (:class:`MechanicsForceModel`, ``--force-model core``: one equilibrium per
+  stage with every FJM jammed at the planned bends) predicts the simulated peak poorly
+  and ranks the partitions weakly (same table: core / sim ratio and Spearman), because
+  the simulated force is carried by states it does not model (advance sub-steps along
+  the interpolated rails, the steer's under-bend, the extension friction).  Cost: per
+  linearisation one partial run per cycle (the base run is the last accepted step's);
+  the number of simulations per optimisation is in bench/plan.md, "Solve times".
   3D problems (the mechanics model is planar) use :class:`ClearanceForceModel`,
   a smooth wall-proximity stand-in, and say so in the plan.
 * **Discrete choices**: candidate partitions from a segmented-least-squares DP over
@@ -936,11 +933,8 @@ class SimulatedForceModel(MechanicsForceModel):
                                    f"{self.problem.name}.", status="simulation_failed")
         self.stats["simulations"] += PREDICT_STATS["simulations"] - n0
         self.stats["time_s"] += time.perf_counter() - t0
-        sp = np.zeros(self.K)
-        for r in pred.steps:
-            m = min(max(int(math.ceil(r.ell - 1e-9)) - 1, 0), self.K - 1)
-            sp[m] = max(sp[m], r.peak_force)
-        out = (1e3 * sp, 1e3 * float(pred.metrics["mean_wall_force_n"]), pred)
+        sp, _mean = _stage_summary(pred.steps, self.K)
+        out = (sp, 1e3 * float(pred.metrics["mean_wall_force_n"]), pred)
         if len(self._cache) >= 512:
             self._cache.pop(next(iter(self._cache)))
         self._cache[key] = out
@@ -1580,8 +1574,6 @@ class ChainNLP:
 
     #: solves whose result failed the exact clearance check and were re-solved with the
     #: sampled clearance raised by the deficit (see :meth:`solve`)
-    repairs = 0
-
     def solve(self, partition, strategy: str = "ES1", warm_bends=None, *, x0=None,
               max_reassign: int = 4, max_outer: int | None = None,
               trust: float = math.radians(1.0), fparams=None) -> SolveRecord:
@@ -1618,7 +1610,6 @@ class ChainNLP:
                 chk2 = verify_plan(self.problem,
                                    self.project(self.bends_of(rep.x), rep.partition))
                 if not chk2["violations"]:
-                    self.repairs += 1
                     return dataclasses.replace(
                         rep, iterations=rec.iterations + rep.iterations,
                         solve_time_s=rec.solve_time_s + rep.solve_time_s,
@@ -2255,9 +2246,7 @@ def optimize(problem, search_result=None, mode: str = "fjm", solver: str = "ipop
     best, refined = explore(warm_bends, warm_source, local_rounds)
     if other_start is not None and getattr(fm, "second_start", False) \
             and eff.get("second_start", True):
-        r2 = getattr(fm, "second_local_rounds", None)
-        best2, refined2 = explore(other_start[1], other_start[0],
-                                  local_rounds if r2 is None else r2)
+        best2, refined2 = explore(other_start[1], other_start[0], local_rounds)
         refined = refined + refined2
         if best2 is not None and (best is None or best2.total < best.total):
             best = best2
@@ -2572,10 +2561,6 @@ def prefetch_reference(problem, mode: str = "fjm", strategy: str = "ES1") -> Non
     rc = reference_candidate(problem)
     if rc is not None:
         th, g, cyc = _candidate_job(problem, rc[0], rc[1], mode, strategy)
-        prefetch(problem, th, g, cyc, mode=mode, strategy=strategy, record_rects=False)
-    # the sampled competitors do not depend on the NLP either (explore_candidates)
-    for part, nb, _src in explore_candidates(problem, np.zeros(problem.robot.segment_count)):
-        th, g, cyc = _candidate_job(problem, part, nb, mode, strategy)
         prefetch(problem, th, g, cyc, mode=mode, strategy=strategy, record_rects=False)
 
 

@@ -196,7 +196,6 @@ def sample_feasible_plans(problem, count: int, *, seed: int = 0, max_len: int = 
     out: list = []
     drawn = 0
     cap = int(max_chains or 100 * count + 200)
-    STATS["work"] = 0
     from . import geometry
     pieces = max(len(geometry.prepare(problem).pieces), 1)
     work = [0]

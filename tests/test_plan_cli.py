@@ -178,9 +178,9 @@ def test_effort_is_recorded_in_the_plan_file(tmp_path, capsys):
     assert "--effort" in capsys.readouterr().err
 
 
-def test_effort_choices_are_the_optimisers_efforts():
-    # the CLI lists the efforts literally (importing planner.optimize would load CasADi
-    # on every command); they must stay the keys of planner.optimize.EFFORTS
+def test_effort_and_force_model_choices_are_the_optimisers():
+    # the CLI lists the efforts and force models literally (importing planner.optimize
+    # would load CasADi on every command); they must stay planner.optimize's
     from planner import optimize as O
     from planner.cli import build_parser
 
@@ -189,3 +189,5 @@ def test_effort_choices_are_the_optimisers_efforts():
     plan = sub.choices["plan"]
     effort = next(a for a in plan._actions if a.dest == "effort")
     assert sorted(effort.choices) == sorted(O.EFFORTS)
+    force = next(a for a in plan._actions if a.dest == "force_model")
+    assert tuple(force.choices) == O.FORCE_MODELS

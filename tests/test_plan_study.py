@@ -151,6 +151,8 @@ def test_choose_by_simulation_weighs_sampled_plans(s_sharp):
     assert list(out.partition) == best["partition"]
     assert out.predicted.metrics["peak_wall_force_n"] * 1e3 == pytest.approx(
         best["peak_mN"], rel=1e-12)
+    # the same candidates as without sampling, plus the four sampled ones
+    assert len(short) == len(base.solver["shortlist"]) + 4
     assert best["score"] <= min(c["score"] for c in base.solver["shortlist"])
     assert not opt.verify_plan(s_sharp, out.signed_bends)["violations"]
 

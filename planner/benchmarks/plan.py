@@ -332,7 +332,6 @@ def _scaling(progress, sizes):
 # ----------------------------------------------------------------------------- report
 def run(args, progress) -> str:
     quick = bool(getattr(args, "quick", False))
-    reps = 1 if quick else 3
     t_all = time.perf_counter()
     load0 = os.getloadavg()[0] if hasattr(os, "getloadavg") else float("nan")
     from planner import optimize as O
@@ -491,10 +490,11 @@ def run(args, progress) -> str:
     L += ["", "## Discrete choices", "", "Cycle partition (s_sharp, cycles of at most 4 "
           "segments, each candidate one screening NLP (feasible bends nearest the "
           "reference) scored by its simulation; total = peak + 0.5 mean (mN) + 0.1 mN/s x "
-          "duration).  Exhaustive enumeration (1490 compositions) is not run under the "
-          "simulation model (one simulation, ~0.1 s, per candidate); the previous "
-          "measurement under the CasADi core found the DP + local search within 7 % of "
-          "the exhaustive optimum at 1.5 % of its solves.", "",
+          f"duration).  Exhaustive enumeration ({len(O.all_partitions(12, 4))} "
+          "compositions) is not run under the simulation model (one simulation, ~0.1 s, "
+          "per candidate); a one-off measurement under the CasADi core (session 1, not "
+          "re-run here) found the DP + local search within 7 % of the exhaustive optimum "
+          "at 1.5 % of its solves.", "",
           "| candidates | number | time s | best partition | best total |", "|---|---|---|---|---|"]
     for label, (num, dt, best) in parts.items():
         L.append(f"| {label} | {num} | {dt:.1f} | "
@@ -517,8 +517,8 @@ def run(args, progress) -> str:
           "(the solution moved sample points to other tube samples' regions, so the NLP is "
           "solved again from it, with its multipliers); iterations are summed over them.  "
           "Cold solves use IPOPT's adaptive barrier update, re-solves a warm start from the "
-          "previous multipliers (before this change: 30 / 35 / 33 / 36 / 48 / 110 "
-          "iterations, 200 segments 361 ms).", "",
+          "previous multipliers (measured before commit fe55f63, which made that "
+          "change: 30 / 35 / 33 / 36 / 48 / 110 iterations, 200 segments 361 ms).", "",
           "| segments | variables | constraints | build s | solve ms [min-max] | "
           "iterations | IPOPT solves | ms / iteration | cycles | status |",
           "|---|---|---|---|---|---|---|---|---|---|"]

@@ -83,9 +83,7 @@ Formulation
   **Sampled competitors** (2D, off by default: :data:`EXPLORE_SAMPLES` says why):
   seeded random feasible plans (:func:`explore_candidates`, :mod:`planner.sampling`)
   can compete in the same choice, for a model whose simulated peak has low basins
-  beyond the trust region's reach (``jsnake bench plan-study`` measures it).  They do
-  not depend on the NLP, so :func:`prefetch_reference` queues their simulations
-  beside it.
+  beyond the trust region's reach (``jsnake bench plan-study`` measures it).
 * A failed solve raises :class:`~planner.errors.SolveFailedError` carrying the
   solver status, the violated constraints and the last iterate; there is no
   silent fallback.
@@ -2792,7 +2790,7 @@ def explore_candidates(problem, like, count: int | None = None, *, seed: int = E
         return []
     key = (id(problem), like.shape[0], count, int(seed), int(max_len))
     hit = _EXPLORE_MEMO.get(key)
-    if hit is None or hit[0] is not problem:   # memo: prefetch_reference draws them first
+    if hit is None or hit[0] is not problem:   # memo: the same draws for every call
         from .sampling import sample_feasible_plans
         plans = sample_feasible_plans(problem, count, seed=seed, max_len=max_len,
                                       n=like.shape[0])
